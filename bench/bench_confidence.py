@@ -17,10 +17,15 @@ import torch
 import fastsweep as fs
 from bench import harness
 from fastsweep.testing import tolerance_check
+from fastsweep.types import SoftArgmaxOutput
 
 SIZES = [(1, 96), (2, 96), (4, 96), (8, 96), (4, 48), (4, 192), (1, 48), (1, 192)]
 H, W = 160, 640
 NAMES = ("index", "expectation", "confidence", "entropy", "prob_at_index", "logsumexp")
+
+
+def _registered_op(V, lambda_v=0.5):
+    return SoftArgmaxOutput(*torch.ops.fastsweep.softargmax_confidence(V, lambda_v))
 
 
 def _grads(out):
@@ -72,14 +77,17 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
         pixels = B * H * W
         fwd_bytes = pixels * (D * elem + 6 * 4)
         bwd_bytes = pixels * (2 * D * elem + 6 * 4)
-        variants = {"triton": fs.softargmax_confidence, "eager": ref_fn, "compile": compiled}
+        # "triton" is the public function (eager calls take its thin autograd.Function path);
+        # "op" is the same kernels through the registered torch.library op, as torch.compile sees it
+        variants = {"triton": fs.softargmax_confidence, "op": _registered_op,
+                    "eager": ref_fn, "compile": compiled}
         row = {"B": B, "D": D}
         for name, fn in variants.items():
             nxt = harness.rotating(Vs)
             with torch.no_grad():
                 fn(Vs[0])  # compile / autotune outside the timing
                 row[f"{name}_fwd_ms"] = harness.bench(lambda: fn(nxt()))
-                if name != "eager":
+                if name not in ("eager", "op"):
                     row[f"{name}_fwd_graph_ms"] = harness.graph_ms(lambda: fn(nxt()))
             leaves = [v.detach().requires_grad_() for v in Vs]
             nxt_leaf = harness.rotating(leaves)
@@ -90,7 +98,7 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
 
             fwd_bwd()
             row[f"{name}_fb_ms"] = harness.bench(fwd_bwd)
-            if name != "eager":
+            if name not in ("eager", "op"):
                 row[f"{name}_fb_graph_ms"] = harness.graph_ms(fwd_bwd)
             if name in ("triton", "compile"):
                 row[f"{name}_fb_peak_extra_MB"] = harness.peak_extra_bytes(fwd_bwd) / 1e6
@@ -113,8 +121,8 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
     return rows
 
 
-COLUMNS = ["B", "D", "triton_fwd_ms", "compile_fwd_ms", "eager_fwd_ms", "fwd_x_compile", "triton_fb_ms",
-           "compile_fb_ms", "eager_fb_ms", "fb_x_compile", "triton_fb_peak_extra_MB", "V_MB"]
+COLUMNS = ["B", "D", "triton_fwd_ms", "op_fwd_ms", "compile_fwd_ms", "eager_fwd_ms", "fwd_x_compile", "triton_fb_ms",
+           "op_fb_ms", "compile_fb_ms", "eager_fb_ms", "fb_x_compile", "triton_fb_peak_extra_MB", "V_MB"]
 GRAPH_COLUMNS = ["B", "D", "triton_fwd_graph_ms", "compile_fwd_graph_ms", "triton_fwd_graph_pct_copy",
                  "fwd_graph_x_compile", "triton_fb_graph_ms", "compile_fb_graph_ms", "triton_fb_graph_pct_copy",
                  "fb_graph_x_compile"]

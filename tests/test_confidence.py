@@ -108,6 +108,51 @@ def test_registered_op_gradcheck_opcheck_compile():
     assert torch.allclose(l1, l2) and torch.allclose(g1, g2, atol=1e-5)
 
 
+@pytest.mark.parametrize("backend", ["reference", "triton"])
+def test_eager_path_equals_registered_op(backend, monkeypatch):
+    """Plain eager calls skip torch.library's dispatch (host time); they must compute exactly
+    what the registered op computes, forward and backward, absent gradients included."""
+    if backend == "triton":
+        pytest.importorskip("triton")
+        if not torch.cuda.is_available() and not _interpreting():
+            pytest.skip("the Triton kernels need CUDA or TRITON_INTERPRET=1")
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    V = awkward_V((2, 13, 3, 5), torch.float32).to(device())
+    gs = [torch.randn(2, 3, 5, device=device()) for _ in range(4)]
+    results = []
+    for call in (lambda x: fs.softargmax_confidence(x, 0.5), lambda x: torch.ops.fastsweep.softargmax_confidence(x, 0.5)):
+        x = V.clone().requires_grad_()
+        o = call(x)
+        (d_all,) = torch.autograd.grad(list(o[:4]), x, gs, retain_graph=True)
+        (d_ent,) = torch.autograd.grad(o[3], x, gs[3])
+        results.append((*o, d_all, d_ent))
+    for name, a, b in zip(NAMES + ("dV", "dV from entropy alone"), *results):
+        assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), name
+
+
+def _interpreting():
+    import os
+
+    return os.environ.get("TRITON_INTERPRET") == "1"
+
+
+def test_eager_path_refuses_double_backward():
+    x = torch.randn(1, 4, 2, 3, dtype=torch.float64, requires_grad=True)
+    o = fs.softargmax_confidence(x, 0.5)
+    (g,) = torch.autograd.grad(o.index.sum(), x, create_graph=True)
+    with pytest.raises(RuntimeError):
+        torch.autograd.grad(g.sum(), x)
+
+
+def test_tracing_sees_the_registered_op():
+    """make_fx (and so torch.export / AOTAutograd) records fastsweep::softargmax_confidence, not
+    the kernels the eager path would run."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    gm = make_fx(lambda x: fs.softargmax_confidence(x, 0.5).index)(torch.randn(1, 4, 2, 3))
+    assert "fastsweep.softargmax_confidence" in gm.code
+
+
 def test_bad_inputs():
     with pytest.raises(ValueError, match=r"V: expected shape \(B, D, H, W\)"):
         fs.softargmax_confidence(torch.randn(3, 4, 5))

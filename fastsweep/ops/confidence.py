@@ -6,6 +6,7 @@ from typing import Optional
 
 import torch
 from torch import Tensor
+from torch.autograd.function import once_differentiable
 
 from fastsweep import _backend, _validate
 from fastsweep.reference import confidence as _ref
@@ -75,18 +76,52 @@ def _setup_context(ctx, inputs, output):
     ctx.set_materialize_grads(False)
 
 
-def _autograd_backward(ctx, g_index, g_expectation, g_confidence, g_entropy, _g_prob, _g_lse):
+def _backward_from_ctx(ctx, grads, backward):
+    g_index, g_expectation, g_confidence, g_entropy = grads[:4]
     if g_index is None and g_expectation is None and g_confidence is None and g_entropy is None:
         return None, None
     V, index, expectation, confidence, lse = ctx.saved_tensors
-    # the backward op folds g_c into g_v (the confidence enters only through v̂, SPEC §2.2) and
+    # the backward folds g_c into g_v (the confidence enters only through v̂, SPEC §2.2) and
     # skips the gradients that are None, in one launch
-    dV = _bwd_op(V, index, expectation, confidence, lse, g_index, g_expectation, g_confidence, g_entropy,
-                 ctx.lambda_v)
+    dV = backward(V, index, expectation, confidence, lse, g_index, g_expectation, g_confidence, g_entropy,
+                  ctx.lambda_v)
     return dV, None
 
 
+def _autograd_backward(ctx, *grads):
+    return _backward_from_ctx(ctx, grads, _bwd_op)
+
+
 _op.register_autograd(_autograd_backward, setup_context=_setup_context)
+
+
+class _Eager(torch.autograd.Function):
+    """The registered op's forward and backward, reached without torch.library's Python dispatch.
+
+    Same kernels, same saved tensors, same backward as ``fastsweep::softargmax_confidence``; it
+    exists for host time alone: on the H100 machine custom_op's wrappers cost ~0.26 ms of the
+    ~0.9 ms a forward+backward took on the host (bench/RESULTS.md, run 5), at batch 1 far more
+    than the 0.05 ms of GPU work. Only plain eager calls take it (:func:`_plain_eager`).
+    """
+
+    @staticmethod
+    def forward(ctx, V, lambda_v):
+        out = _forward(V, lambda_v)
+        _setup_context(ctx, (V, lambda_v), out)
+        return out
+
+    @staticmethod
+    @once_differentiable  # like the registered backward op: a second derivative is an error, not zeros
+    def backward(ctx, *grads):
+        return _backward_from_ctx(ctx, grads, _backward)
+
+
+def _plain_eager(V: Tensor) -> bool:
+    # Anything that traces or transforms (torch.compile, make_fx, FakeTensor, vmap/grad, tensor
+    # subclasses, dispatch modes) must see the registered op, which it knows how to handle.
+    return (type(V) is torch.Tensor and not torch.compiler.is_compiling()
+            and torch._C._len_torch_dispatch_stack() == 0
+            and not torch._C._are_functorch_transforms_active())
 
 
 def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
@@ -110,4 +145,6 @@ def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
         torch.Size([2, 160, 640])
     """
     V = _validate.confidence_args(V)
+    if _plain_eager(V):
+        return SoftArgmaxOutput(*_Eager.apply(V, float(lambda_v)))
     return SoftArgmaxOutput(*_op(V, float(lambda_v)))
