@@ -15,43 +15,26 @@ hypothesis (P = 0, contributes nothing); an all-``−inf`` pixel yields NaN outp
 
 from __future__ import annotations
 
-import inspect
-import os
-
 import torch
 import triton
 import triton.language as tl
 
 from fastsweep import _validate
-
-_INTERPRET = os.environ.get("TRITON_INTERPRET", "0") == "1"
-
-# Small blocks under the interpreter make the awkward-shape tests cross several chunks and tiles.
-_INTERPRET_CONFIG = {"BLOCK_P": 16, "BLOCK_D": 8}
+from fastsweep.kernels._tuning import INTERPRET, Tuned
 
 
-def _configs():
-    # Measured on an H100 (bench/tune_confidence.py, bench/RESULTS.md): 256 pixels × 32
-    # hypotheses on 4 warps keeps the most loads in flight, 87 % of copy bandwidth at batch 1;
-    # 8 warps on the same tile halves it. Neighbours stay in the list for other cards and D.
-    return [
-        triton.Config({"BLOCK_P": bp, "BLOCK_D": bd}, num_warps=nw)
-        for bp, bd, nw in [
-            (256, 32, 4), (256, 16, 4), (512, 16, 4), (512, 32, 8), (256, 64, 8), (128, 32, 4), (128, 64, 4),
-            (64, 32, 4),
-        ]
-    ]
+def _tiles(triples):
+    return [{"BLOCK_P": bp, "BLOCK_D": bd, "num_warps": nw} for bp, bd, nw in triples]
 
 
-def _autotune(key):
-    # Time the candidates from CUDA-graph replays: at batch 1 the kernels take less GPU time than
-    # a launch takes on the host, and host-bound timings pick a config at random.
-    kwargs = {}
-    if "do_bench" in inspect.signature(triton.autotune).parameters:
-        from triton.testing import do_bench_cudagraph
-
-        kwargs["do_bench"] = lambda fn, quantiles: do_bench_cudagraph(fn, rep=20, quantiles=quantiles)
-    return triton.autotune(configs=_configs(), key=key, **kwargs)
+# Candidates measured on an H100 (bench/tune_confidence.py, bench/RESULTS.md): many small
+# programs (32 pixels × 128 hypotheses on 2 warps, the whole depth axis of D ≤ 128 in one load)
+# balance the 132 SMs best at batch 4; the wide 256 × 32 tile is the batch-1 / large-D fallback.
+_FWD_TILES = _tiles([(32, 128, 2), (64, 128, 4), (32, 64, 2), (64, 64, 2), (16, 128, 2), (256, 32, 4), (512, 16, 4),
+                     (128, 32, 4)])
+_BWD_TILES = _tiles([(256, 32, 4), (128, 32, 4), (32, 128, 2), (64, 64, 2), (64, 128, 4)])
+# Small tiles under the interpreter make the awkward-shape tests cross several chunks and tiles.
+_INTERPRET_TILE = {"BLOCK_P": 16, "BLOCK_D": 8}
 
 
 @triton.jit
@@ -76,7 +59,7 @@ def _pixel_tile(HW, BLOCK_P: tl.constexpr):
 def _softargmax_fwd_kernel(
     V,  # *fp16/bf16/fp32: responses (B, D, H, W), any strides
     IDX, EXP, CONF, ENT, PROB, LSE,  # *fp32: (B, H, W) contiguous outputs
-    NB, D, HW, W,  # sizes (NB = batch: only an autotuning key, the grid's y axis walks it)
+    D, HW, W,  # sizes (the grid's y axis walks the batch)
     s_b, s_d, s_h, s_w,  # V's strides (elements)
     lambda_v,  # confidence scale
     FLAT: tl.constexpr,
@@ -142,7 +125,7 @@ def _softargmax_bwd_kernel(
     DV,  # *V.dtype: gradient (B, D, H, W), own strides
     IDX, EXP, CONF, LSE,  # *fp32: saved d̂, v̂, ĉ, ℓ (B, H, W) contiguous
     GD, GV, GC, GH,  # *fp32: incoming g_d, g_v, g_c, g_h (B, H, W) contiguous; unread when HAS_* is off
-    NB, D, HW, W,
+    D, HW, W,
     s_b, s_d, s_h, s_w,
     t_b, t_d, t_h, t_w,  # DV's strides
     lambda_v,
@@ -189,17 +172,12 @@ def _softargmax_bwd_kernel(
         tl.store(g_base[None, :] + od * t_d, dv.to(DV.dtype.element_ty), mask=mask)
 
 
-_fwd_tuned = _autotune(["NB", "D", "HW", "FLAT"])(_softargmax_fwd_kernel)
-_bwd_tuned = _autotune(["NB", "D", "HW", "FLAT", "FLAT_DV", "HAS_GD", "HAS_GV", "HAS_GC", "HAS_GH"])(
-    _softargmax_bwd_kernel)
+_fwd = Tuned(_softargmax_fwd_kernel, _FWD_TILES, _INTERPRET_TILE)
+_bwd = Tuned(_softargmax_bwd_kernel, _BWD_TILES, _INTERPRET_TILE)
 
 
-def _launch(raw, tuned, args, flags: dict, HW: int, B: int) -> None:
-    """Launch ``raw`` under the interpreter, else the autotuned kernel, on ``args`` + constexprs."""
-    if _INTERPRET:
-        raw[(triton.cdiv(HW, _INTERPRET_CONFIG["BLOCK_P"]), B)](*args, **flags, **_INTERPRET_CONFIG)
-    else:
-        tuned[lambda meta: (triton.cdiv(HW, meta["BLOCK_P"]), B)](*args, **flags)
+def _grid(HW: int, B: int):
+    return lambda cfg: (triton.cdiv(HW, cfg["BLOCK_P"]), B)
 
 
 def _flat(t: torch.Tensor) -> bool:
@@ -210,7 +188,7 @@ def _check_kernel_input(V: torch.Tensor) -> None:
     _validate.confidence_args(V)
     if V.dtype not in (torch.float16, torch.bfloat16, torch.float32):
         raise TypeError(f"V: the Triton kernel takes float16/bfloat16/float32 (B, D, H, W), got {V.dtype}")
-    if V.device.type != "cuda" and not _INTERPRET:
+    if V.device.type != "cuda" and not INTERPRET:
         raise RuntimeError(f"V: on {V.device} the Triton kernel needs TRITON_INTERPRET=1 set before triton is "
                            "imported (or FASTSWEEP_BACKEND=reference)")
 
@@ -228,8 +206,9 @@ def softargmax_confidence_forward(V: torch.Tensor, lambda_v: float):
     outs = [torch.empty((B, H, W), dtype=torch.float32, device=V.device) for _ in range(6)]
     if B == 0 or HW == 0:
         return tuple(outs)
-    args = (V, *outs, B, D, HW, W, *V.stride(), float(lambda_v))
-    _launch(_softargmax_fwd_kernel, _fwd_tuned, args, {"FLAT": _flat(V)}, HW, B)
+    args = (V, *outs, D, HW, W, *V.stride(), float(lambda_v))
+    flags = {"FLAT": _flat(V)}
+    _fwd((B, D, HW, V.dtype, *flags.values()), _grid(HW, B), args, flags)
     return tuple(outs)
 
 
@@ -251,7 +230,11 @@ def softargmax_confidence_backward(V, index, expectation, confidence, logsumexp,
             return None
         if t.shape != (B, H, W):
             raise ValueError(f"{name}: expected shape ({B}, {H}, {W}), got {tuple(t.shape)}")
-        return t.to(device=V.device, dtype=torch.float32).contiguous()
+        # checked in Python first: each no-op .to()/.contiguous() is an aten call, ~10 µs of host
+        # time apiece on the H100 machine, eight maps per backward
+        if t.dtype != torch.float32 or t.device != V.device or not t.is_contiguous():
+            t = t.to(device=V.device, dtype=torch.float32).contiguous()
+        return t
 
     saved = [per_pixel(n, t) for n, t in (("index", index), ("expectation", expectation),
                                           ("confidence", confidence), ("logsumexp", logsumexp))]
@@ -266,6 +249,6 @@ def softargmax_confidence_backward(V, index, expectation, confidence, logsumexp,
     flags.update({f"HAS_{k}": g is not None for k, g in zip(("GD", "GV", "GC", "GH"), grads)})
     # an absent gradient's pointer is never read: any float32 map stands in for it
     grads = [saved[0] if g is None else g for g in grads]
-    args = (V, dV, *saved, *grads, B, D, HW, W, *V.stride(), *dV.stride(), float(lambda_v))
-    _launch(_softargmax_bwd_kernel, _bwd_tuned, args, flags, HW, B)
+    args = (V, dV, *saved, *grads, D, HW, W, *V.stride(), *dV.stride(), float(lambda_v))
+    _bwd((B, D, HW, V.dtype, *flags.values()), _grid(HW, B), args, flags)
     return dV

@@ -1,0 +1,96 @@
+"""The tile chooser behind every Triton launch (kernels/_tuning.py), with a stand-in kernel and
+stand-in timings: the real timings need a GPU, the choosing logic does not."""
+
+import pytest
+
+pytest.importorskip("triton")
+
+import triton.testing  # noqa: E402
+from triton.runtime.errors import OutOfResources  # noqa: E402
+
+from fastsweep.kernels import _tuning  # noqa: E402
+
+
+class FakeKernel:
+    __name__ = "fake_kernel"
+
+    def __init__(self, too_big=()):
+        self.launches = []
+        self.too_big = set(too_big)
+
+    def __getitem__(self, grid):
+        def launch(*args, **kw):
+            if kw["BLOCK_P"] in self.too_big:
+                raise OutOfResources(99999, 1000, "shared memory")
+            self.launches.append((grid, args, kw))
+        return launch
+
+
+TILES = [{"BLOCK_P": 64, "num_warps": 4}, {"BLOCK_P": 32, "num_warps": 2}, {"BLOCK_P": 128, "num_warps": 4}]
+TIMES = {64: 0.30, 32: 0.10, 128: 0.05}
+
+
+@pytest.fixture
+def timed(monkeypatch):
+    monkeypatch.setattr(_tuning, "INTERPRET", False)
+    timings = []
+
+    def fake_bench(fn, rep=20, return_mode="median"):
+        fn()
+        cfg = kernel_under_test.launches[-1][2]
+        timings.append(cfg["BLOCK_P"])
+        return TIMES[cfg["BLOCK_P"]]
+
+    monkeypatch.setattr(triton.testing, "do_bench_cudagraph", fake_bench)
+    return timings
+
+
+kernel_under_test = None
+
+
+def make(too_big=()):
+    global kernel_under_test
+    kernel_under_test = FakeKernel(too_big)
+    return _tuning.Tuned(kernel_under_test, TILES, {"BLOCK_P": 16, "num_warps": 1}), kernel_under_test
+
+
+def grid(cfg):
+    return (1000 // cfg["BLOCK_P"], 3)
+
+
+def test_chooses_the_fastest_once_per_key(timed):
+    t, k = make()
+    t(("key", 1), grid, (1, 2), {"FLAT": True})
+    assert t.cache[("key", 1)] == TILES[2]
+    assert k.launches[-1] == ((1000 // 128, 3), (1, 2), {"FLAT": True, **TILES[2]})  # the real launch
+    n = len(k.launches)
+    t(("key", 1), grid, (5, 6), {"FLAT": True})
+    assert len(k.launches) == n + 1 and len(timed) == 3  # no re-timing for a known key
+    t(("key", 2), grid, (1, 2), {"FLAT": False})
+    assert len(timed) == 6  # a new key is timed afresh
+
+
+def test_skips_tiles_that_do_not_fit(timed):
+    t, k = make(too_big={128})
+    t("k", grid, (), {})
+    assert t.cache["k"] == TILES[1]
+    t2, _ = make(too_big={32, 64, 128})
+    with pytest.raises(RuntimeError, match="fake_kernel: no candidate tile fits"):
+        t2("k", grid, (), {})
+
+
+def test_no_timing_inside_a_graph_capture(timed, monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
+    t, k = make()
+    t("k", grid, (), {})
+    assert timed == [] and "k" not in t.cache and k.launches[-1][2] == TILES[0]
+
+
+def test_interpreter_launches_its_fixed_tile(monkeypatch):
+    monkeypatch.setattr(_tuning, "INTERPRET", True)
+    t, k = make()
+    t("k", grid, (7,), {"A": 1})
+    assert k.launches == [((1000 // 16, 3), (7,), {"A": 1, "BLOCK_P": 16, "num_warps": 1})] and t.cache == {}
