@@ -103,6 +103,11 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
             if name in ("triton", "compile"):
                 row[f"{name}_fb_peak_extra_MB"] = harness.peak_extra_bytes(fwd_bwd) / 1e6
         row["V_MB"] = Vs[0].numel() * elem / 1e6
+        # the copy ceiling at this size (a 40 MB copy does not reach the 2 GiB copy's rate)
+        dst = torch.empty_like(Vs[0])
+        t_copy = harness.graph_ms(lambda dst=dst, src=Vs[1]: dst.copy_(src))
+        if t_copy:
+            row["copy_same_size_GBs"] = 2 * Vs[0].numel() * elem / t_copy / 1e6
         row["triton_fwd_GBs"] = fwd_bytes / row["triton_fwd_ms"] / 1e6
         row["triton_fwd_pct_copy"] = 100 * row["triton_fwd_GBs"] / copy_gbs
         row["triton_fb_GBs"] = (fwd_bytes + bwd_bytes) / row["triton_fb_ms"] / 1e6
@@ -116,14 +121,14 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
                 row[f"triton_{mode}_graph_pct_copy"] = 100 * nbytes / t / 1e6 / copy_gbs
         row["fwd_x_eager"] = row["eager_fwd_ms"] / row["triton_fwd_ms"]
         rows.append(row)
-        del Vs, leaves
+        del Vs, leaves, dst
         torch.cuda.empty_cache()
     return rows
 
 
 COLUMNS = ["B", "D", "triton_fwd_ms", "op_fwd_ms", "compile_fwd_ms", "eager_fwd_ms", "fwd_x_compile", "triton_fb_ms",
            "op_fb_ms", "compile_fb_ms", "eager_fb_ms", "fb_x_compile", "triton_fb_peak_extra_MB", "V_MB"]
-GRAPH_COLUMNS = ["B", "D", "triton_fwd_graph_ms", "compile_fwd_graph_ms", "triton_fwd_graph_pct_copy",
+GRAPH_COLUMNS = ["B", "D", "copy_same_size_GBs", "triton_fwd_graph_ms", "compile_fwd_graph_ms", "triton_fwd_graph_pct_copy",
                  "fwd_graph_x_compile", "triton_fb_graph_ms", "compile_fb_graph_ms", "triton_fb_graph_pct_copy",
                  "fb_graph_x_compile"]
 

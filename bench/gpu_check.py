@@ -113,7 +113,7 @@ def main():
     from fastsweep.kernels import confidence as _k
 
     results["chosen_configs"] = {name: {str(k): str(v) for k, v in t.cache.items()}
-                                 for name, t in (("fwd", _k._fwd_tuned), ("bwd", _k._bwd_tuned))}
+                                 for name, t in (("fwd", _k._fwd), ("bwd", _k._bwd))}
     harness.dump(os.path.join(out_dir, "gpu_check.json"), results)
 
     print()
