@@ -121,6 +121,7 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
                 row[f"triton_{mode}_graph_pct_copy"] = 100 * nbytes / t / 1e6 / copy_gbs
         row["fwd_x_eager"] = row["eager_fwd_ms"] / row["triton_fwd_ms"]
         rows.append(row)
+        print("row", {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
         del Vs, leaves, dst
         torch.cuda.empty_cache()
     return rows
