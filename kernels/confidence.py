@@ -27,9 +27,10 @@ def _tiles(triples):
     return [{"BLOCK_P": bp, "BLOCK_D": bd, "num_warps": nw} for bp, bd, nw in triples]
 
 
-# Candidates measured on an H100 (bench/tune_confidence.py, bench/RESULTS.md): many small
-# programs (32 pixels × 128 hypotheses on 2 warps, the whole depth axis of D ≤ 128 in one load)
-# balance the 132 SMs best at batch 4; the wide 256 × 32 tile is the batch-1 / large-D fallback.
+# Candidates measured on an H100 (bench/tune_confidence.py, bench/RESULTS.md runs 5–6): many
+# small programs (32–64 pixels × 64–128 hypotheses on 2 warps) balance the 132 SMs from batch 2
+# up (1600 programs of 256 pixels left a 1.5-wave tail at batch 4: 80 % -> 87 % of copy); wide
+# 512 × 16 / 256 × 32 tiles on 4 warps win at batch 1, where there are few pixels to spread.
 _FWD_TILES = _tiles([(32, 128, 2), (64, 128, 4), (32, 64, 2), (64, 64, 2), (16, 128, 2), (256, 32, 4), (512, 16, 4),
                      (128, 32, 4)])
 _BWD_TILES = _tiles([(256, 32, 4), (128, 32, 4), (32, 128, 2), (64, 64, 2), (64, 128, 4)])
