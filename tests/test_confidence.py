@@ -108,14 +108,10 @@ def test_registered_op_gradcheck_opcheck_compile():
     assert torch.allclose(l1, l2) and torch.allclose(g1, g2, atol=1e-5)
 
 
-@pytest.mark.parametrize("backend", ["reference", "triton"])
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
 def test_eager_path_equals_registered_op(backend, monkeypatch):
     """Plain eager calls skip torch.library's dispatch (host time); they must compute exactly
     what the registered op computes, forward and backward, absent gradients included."""
-    if backend == "triton":
-        pytest.importorskip("triton")
-        if not torch.cuda.is_available() and not _interpreting():
-            pytest.skip("the Triton kernels need CUDA or TRITON_INTERPRET=1")
     monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
     V = awkward_V((2, 13, 3, 5), torch.float32).to(device())
     gs = [torch.randn(2, 3, 5, device=device()) for _ in range(4)]
@@ -128,12 +124,6 @@ def test_eager_path_equals_registered_op(backend, monkeypatch):
         results.append((*o, d_all, d_ent))
     for name, a, b in zip(NAMES + ("dV", "dV from entropy alone"), *results):
         assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), name
-
-
-def _interpreting():
-    import os
-
-    return os.environ.get("TRITON_INTERPRET") == "1"
 
 
 def test_eager_path_refuses_double_backward():

@@ -12,6 +12,9 @@ from fastsweep.kernels import _tuning  # noqa: E402
 
 
 class FakeKernel:
+    """Records launches (grid, args, constexprs); tiles in ``too_big`` fail like a real
+    compile that runs out of shared memory."""
+
     __name__ = "fake_kernel"
 
     def __init__(self, too_big=()):
@@ -31,35 +34,32 @@ TIMES = {64: 0.30, 32: 0.10, 128: 0.05}
 
 
 @pytest.fixture
-def timed(monkeypatch):
+def make(monkeypatch):
+    """A factory of (Tuned, FakeKernel, timed tiles) with stand-in graph timings from TIMES."""
     monkeypatch.setattr(_tuning, "INTERPRET", False)
-    timings = []
+    timed, kernels = [], []
 
     def fake_bench(fn, rep=20, return_mode="median"):
         fn()
-        cfg = kernel_under_test.launches[-1][2]
-        timings.append(cfg["BLOCK_P"])
-        return TIMES[cfg["BLOCK_P"]]
+        block = kernels[-1].launches[-1][2]["BLOCK_P"]
+        timed.append(block)
+        return TIMES[block]
 
     monkeypatch.setattr(triton.testing, "do_bench_cudagraph", fake_bench)
-    return timings
 
+    def factory(too_big=()):
+        kernels.append(FakeKernel(too_big))
+        return _tuning.Tuned(kernels[-1], TILES, {"BLOCK_P": 16, "num_warps": 1}), kernels[-1], timed
 
-kernel_under_test = None
-
-
-def make(too_big=()):
-    global kernel_under_test
-    kernel_under_test = FakeKernel(too_big)
-    return _tuning.Tuned(kernel_under_test, TILES, {"BLOCK_P": 16, "num_warps": 1}), kernel_under_test
+    return factory
 
 
 def grid(cfg):
     return (1000 // cfg["BLOCK_P"], 3)
 
 
-def test_chooses_the_fastest_once_per_key(timed):
-    t, k = make()
+def test_chooses_the_fastest_once_per_key(make):
+    t, k, timed = make()
     t(("key", 1), grid, (1, 2), {"FLAT": True})
     assert t.cache[("key", 1)] == TILES[2]
     assert k.launches[-1] == ((1000 // 128, 3), (1, 2), {"FLAT": True, **TILES[2]})  # the real launch
@@ -70,27 +70,27 @@ def test_chooses_the_fastest_once_per_key(timed):
     assert len(timed) == 6  # a new key is timed afresh
 
 
-def test_skips_tiles_that_do_not_fit(timed):
-    t, k = make(too_big={128})
+def test_skips_tiles_that_do_not_fit(make):
+    t, k, _ = make(too_big={128})
     t("k", grid, (), {})
     assert t.cache["k"] == TILES[1]
-    t2, _ = make(too_big={32, 64, 128})
+    t2, _, _ = make(too_big={32, 64, 128})
     with pytest.raises(RuntimeError, match="fake_kernel: no candidate tile fits"):
         t2("k", grid, (), {})
 
 
-def test_no_timing_inside_a_graph_capture(timed, monkeypatch):
+def test_no_timing_inside_a_graph_capture(make, monkeypatch):
     import torch
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
     monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
-    t, k = make()
+    t, k, timed = make()
     t("k", grid, (), {})
     assert timed == [] and "k" not in t.cache and k.launches[-1][2] == TILES[0]
 
 
-def test_interpreter_launches_its_fixed_tile(monkeypatch):
+def test_interpreter_launches_its_fixed_tile(make, monkeypatch):
+    t, k, _ = make()
     monkeypatch.setattr(_tuning, "INTERPRET", True)
-    t, k = make()
     t("k", grid, (7,), {"A": 1})
     assert k.launches == [((1000 // 16, 3), (7,), {"A": 1, "BLOCK_P": 16, "num_warps": 1})] and t.cache == {}

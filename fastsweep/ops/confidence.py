@@ -99,8 +99,8 @@ class _Eager(torch.autograd.Function):
     """The registered op's forward and backward, reached without torch.library's Python dispatch.
 
     Same kernels, same saved tensors, same backward as ``fastsweep::softargmax_confidence``; it
-    exists for host time alone: on the H100 machine custom_op's wrappers cost ~0.26 ms of the
-    ~0.9 ms a forward+backward took on the host (bench/RESULTS.md, run 5), at batch 1 far more
+    exists for host time alone: on the H100 machine custom_op's wrappers cost ~0.3 ms of host
+    time per forward+backward (0.71 against 0.41 ms at batch 1, bench/RESULTS.md run 6), far more
     than the 0.05 ms of GPU work. Only plain eager calls take it (:func:`_plain_eager`).
     """
 
