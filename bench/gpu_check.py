@@ -122,8 +122,7 @@ def main():
     if "sanitize" in results:
         print("memcheck:", results["sanitize"]["summary"])
     print("\n".join(results["profile_fb_b1"].splitlines()[:16]))
-    print("launch floor:", {k: round(v, 4) for k, v in results["launch_floor_ms"].items()},
-          )
+    print("launch floor:", {k: round(v, 4) for k, v in results["launch_floor_ms"].items()})
     for name, cfgs in results["chosen_configs"].items():
         for k, v in cfgs.items():
             print(f"  {name} {k}: {v}")

@@ -1,6 +1,7 @@
 """Host time of softargmax_confidence's call paths on CUDA (µs per call, time.perf_counter over
-many calls): how much of an eager forward+backward is Python, dispatch and autograd rather than
-GPU work. Tiny per-pixel work keeps the GPU out of the way.
+many calls without a sync): how much of an eager forward+backward is Python, dispatch and
+autograd rather than GPU work. At the paper's batch-1 size the GPU work (0.05 ms per
+forward+backward) is far below the host time, so the loop measures the host.
 
     python bench/host_confidence.py
 """
@@ -16,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch  # noqa: E402
 
 import fastsweep as fs  # noqa: E402
-from bench import harness  # noqa: E402
+from bench import bench_confidence, harness  # noqa: E402
 
 
 def host_us(fn, n: int = 300) -> float:
@@ -53,7 +54,7 @@ def measure(B: int = 1, D: int = 96, H: int = 160, W: int = 640) -> dict:
     gs = [torch.randn(B, H, W, device="cuda") for _ in range(4)]
     paths = {
         "public function": lambda v: fs.softargmax_confidence(v, 0.5),
-        "registered op": lambda v: torch.ops.fastsweep.softargmax_confidence(v, 0.5),
+        "registered op": bench_confidence._registered_op,
         "autograd.Function, allocation only": lambda v: _AllocOnly.apply(v, 0.5),
         "torch.compile(reference)": torch.compile(lambda v: fs.reference.softargmax_confidence(v, 0.5)),
     }
