@@ -134,6 +134,73 @@ GRAPH_COLUMNS = ["B", "D", "copy_same_size_GBs", "triton_fwd_graph_ms", "compile
                  "fb_graph_x_compile"]
 
 
+SANITIZE_SNIPPET = """
+import torch, fastsweep as fs
+V = torch.randn(2, 37, 13, 29, device="cuda", requires_grad=True)
+o = fs.softargmax_confidence(V[:, :, :, 1:], 0.5)
+(o.index.sum() + o.confidence.sum() + o.entropy.sum()).backward()
+Vh = torch.randn(1, 96, 8, 40, device="cuda", dtype=torch.bfloat16, requires_grad=True)
+o = fs.softargmax_confidence(Vh.permute(0, 1, 3, 2), 0.5)
+(o.index.sum() + o.expectation.sum()).backward()
+torch.cuda.synchronize()
+print("sanitize run done")
+"""
+
+
+def profile_fwd_bwd(out_dir: str, B: int = 1) -> str:
+    """Where host time goes in forward+backward at batch 1 (torch.profiler, CPU time)."""
+    import os
+
+    V = torch.randn(B, 96, H, W, device="cuda", requires_grad=True)
+    gs = [torch.randn(B, H, W, device="cuda") for _ in range(4)]
+
+    def fb():
+        o = fs.softargmax_confidence(V)
+        return torch.autograd.grad(_grads(o), V, gs)
+
+    for _ in range(5):
+        fb()
+    torch.cuda.synchronize()
+    with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU,
+                                            torch.profiler.ProfilerActivity.CUDA]) as prof:
+        for _ in range(20):
+            fb()
+        torch.cuda.synchronize()
+    text = prof.key_averages().table(sort_by="cpu_time_total", row_limit=25)
+    with open(os.path.join(out_dir, "profile_confidence_fb_b1.txt"), "w") as fh:
+        fh.write(text)
+    return text
+
+
+def gpu_section(ctx) -> dict:
+    """The GPU check's confidence section (bench/gpu_check.py)."""
+    from fastsweep.kernels import confidence as _k
+
+    checks = check_correctness()
+    for r in checks:
+        print("correctness", r, flush=True)
+    sizes = [(1, 96), (4, 96)] if ctx.quick else SIZES
+    rows = run(ctx.copy_gbs, sizes)
+    result = {"correctness": checks, "rows": rows, "profile_fb_b1": profile_fwd_bwd(ctx.out_dir)}
+    result["chosen_configs"] = {name: {str(k): str(v) for k, v in t.cache.items()}
+                                for name, t in (("fwd", _k._fwd), ("bwd", _k._bwd))}
+    return result
+
+
+def summary(result: dict) -> str:
+    checks = result["correctness"]
+    lines = ["correctness: " + ("all ok" if all(r["ok"] for r in checks) else str([r for r in checks if not r["ok"]]))]
+    lines += result["profile_fb_b1"].splitlines()[:16]
+    for name, cfgs in result["chosen_configs"].items():
+        lines += [f"  {name} {k}: {v}" for k, v in cfgs.items()]
+    lines.append("softargmax_confidence (float32, H×W = 160×640; ms are do_bench medians, eager launches;"
+                 " x = speed-up over torch.compile)")
+    lines.append(harness.table(result["rows"], COLUMNS))
+    lines.append("the same, replayed from CUDA graphs (GPU time, launch overhead removed); % of copy bandwidth")
+    lines.append(harness.table(result["rows"], GRAPH_COLUMNS))
+    return "\n".join(lines)
+
+
 if __name__ == "__main__":
     bw = harness.copy_bandwidth()
     print(f"copy bandwidth {bw:.0f} GB/s")
