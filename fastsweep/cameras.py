@@ -29,6 +29,7 @@ __all__ = [
     "OCamModel",
     "KannalaBrandtModel",
     "Rig",
+    "camera_from_dict",
     "rodrigues",
     "load_omnimvs_images",
 ]
@@ -264,6 +265,13 @@ class OCamModel(CameraModel):
                    max_fov=max_fov)
 
 
+    def to_dict(self) -> dict:
+        """Plain JSON/YAML-able parameters (Python floats: an exact round trip through
+        :func:`camera_from_dict`, JSON and YAML)."""
+        return {"model": "ocam", "inv_poly": self.inv_poly.tolist(), "poly": self.poly.tolist(),
+                "center": list(self.center), "affine": list(self.affine),
+                "image_size": list(self.image_size), "max_fov": self.max_fov}
+
 def _counted(values, what: str) -> list[float]:
     vals = [float(v) for v in values]
     n = int(vals[0])
@@ -360,6 +368,30 @@ class KannalaBrandtModel(CameraModel):
         ray = torch.where(invalid[..., None], torch.full_like(ray, float("nan")), ray)
         return ray.to(out_dtype)
 
+
+    def to_dict(self) -> dict:
+        """Plain JSON/YAML-able parameters (see :func:`camera_from_dict`)."""
+        return {"model": "kannala_brandt", "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
+                "k": list(self.k), "alpha": self.alpha, "image_size": list(self.image_size),
+                "max_fov": self.max_fov}
+
+
+_CAMERA_MODELS = {"ocam": OCamModel, "kannala_brandt": KannalaBrandtModel}
+
+
+def camera_from_dict(d: dict) -> CameraModel:
+    """The camera model of ``d = camera.to_dict()`` (``d["model"]``: ``"ocam"`` or
+    ``"kannala_brandt"``; the other keys are the model's constructor arguments)."""
+    if not isinstance(d, dict) or "model" not in d:
+        raise ValueError(f"camera: expected a dict with a 'model' key, got {d!r}")
+    kind = d["model"]
+    if kind not in _CAMERA_MODELS:
+        raise ValueError(f"camera: model {kind!r} is not supported (expected one of {sorted(_CAMERA_MODELS)})")
+    params = {k: v for k, v in d.items() if k != "model"}
+    try:
+        return _CAMERA_MODELS[kind](**params)
+    except TypeError as e:
+        raise ValueError(f"camera: bad parameters for model {kind!r}: {e}") from None
 
 def rodrigues(rvec: torch.Tensor) -> torch.Tensor:
     """Rotation vectors ``(..., 3)`` -> rotation matrices ``(..., 3, 3)`` (same dtype)."""
@@ -493,6 +525,50 @@ class Rig:
                 for K, D, s in zip(Ks, Ds, image_sizes)]
         return cls(cams, poses, min_depth=min_depth)
 
+
+    # ---- plain-container form (checkpoints, JSON, YAML) -----------------------------------
+    FORMAT = "fastsweep-rig/1"
+
+    def to_dict(self) -> dict:
+        """The rig as plain lists/floats/strings: every camera's model and parameters, its pose,
+        ``min_depth``. ``Rig.from_dict(rig.to_dict())`` rebuilds it exactly (Python floats keep
+        float64, and JSON/YAML write floats with ``repr``, so the round trip through either is
+        exact too). Loads with ``torch.load(weights_only=True)`` inside a checkpoint.
+
+        ``{"format": "fastsweep-rig/1", "min_depth": float | None,
+        "cameras": [{"model": "ocam" | "kannala_brandt", ...parameters, "pose": [rx, ry, rz, tx, ty, tz]}],
+        "image_paths": [...]}`` (``image_paths`` only when set).
+        """
+        cams = []
+        for cam, pose in zip(self.cameras, self.poses.tolist()):
+            if not hasattr(cam, "to_dict"):
+                raise TypeError(f"cameras: {type(cam).__name__} has no to_dict(); cannot serialise this rig")
+            cams.append({**cam.to_dict(), "pose": pose})
+        d = {"format": self.FORMAT, "min_depth": None if self.min_depth is None else float(self.min_depth),
+             "cameras": cams}
+        if self.image_paths is not None:
+            d["image_paths"] = list(self.image_paths)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Rig":
+        """The rig of ``d = rig.to_dict()``; a clear error names what is missing or wrong."""
+        if not isinstance(d, dict):
+            raise TypeError(f"d: expected a dict from Rig.to_dict(), got {type(d).__name__}")
+        fmt = d.get("format")
+        if fmt != cls.FORMAT:
+            raise ValueError(f"d: format {fmt!r} is not {cls.FORMAT!r} (not a Rig.to_dict() dict?)")
+        if not isinstance(d.get("cameras"), list) or not d["cameras"]:
+            raise ValueError("d: 'cameras' must be a non-empty list")
+        cams, poses = [], []
+        for i, c in enumerate(d["cameras"]):
+            if not isinstance(c, dict) or "pose" not in c:
+                raise ValueError(f"d: camera {i}: expected a dict with a 'pose' key")
+            poses.append([float(v) for v in c["pose"]])
+            cams.append(camera_from_dict({k: v for k, v in c.items() if k != "pose"}))
+        min_depth = d.get("min_depth")
+        return cls(cams, poses, min_depth=None if min_depth is None else float(min_depth),
+                   image_paths=d.get("image_paths"))
 
 def load_omnimvs_images(rig_or_config, frame: int | None = None, grey: bool = False) -> list:
     """Read one frame of an OmniMVS-format capture: K images (``numpy`` uint8, RGB or grey).
