@@ -25,7 +25,8 @@ import torch
 from .cameras import OCamModel, Rig
 from .geometry import equirect_rays
 
-__all__ = ["default_rig", "Scene", "random_scene", "render", "ground_truth", "SyntheticFrame", "make_frame"]
+__all__ = ["default_rig", "Scene", "random_scene", "render", "ground_truth", "SyntheticFrame", "make_frame", "cast",
+           "camera_rays"]
 
 _LIGHT = torch.tensor([0.3, -1.0, 0.2], dtype=torch.float64)  # towards the light: above (y is down)
 _LIGHT = _LIGHT / _LIGHT.norm()
@@ -277,6 +278,46 @@ def _cast(scene, o, d):
     t, n, sid = scene.intersect(o, d)
     p = o + t[:, None] * d
     return scene.shade(p, n, sid), t, n
+
+
+def cast(scene: Scene, origins: torch.Tensor, dirs: torch.Tensor, chunk: int = 1 << 20):
+    """Ray-cast ``scene`` along rays ``origins, dirs: (N, 3)`` (rig frame, ``dirs`` unit):
+    colour ``(N, 3)``, hit distance ``(N,)`` and outward normal ``(N, 3)``, in the rays' dtype and
+    device. :func:`render` and :func:`ground_truth` are this on camera / equirect rays; callers
+    that render many scenes with one rig keep the rays and call this (no unprojection per scene).
+    """
+    if origins.shape != dirs.shape or dirs.ndim != 2 or dirs.shape[-1] != 3:
+        raise ValueError(f"origins, dirs: expected two (N, 3) tensors, got {tuple(origins.shape)} and "
+                         f"{tuple(dirs.shape)}")
+    parts = [_cast(scene, origins[s:s + chunk], dirs[s:s + chunk]) for s in range(0, dirs.shape[0], chunk)]
+    if not parts:
+        empty = dirs.new_zeros(0)
+        return dirs.new_zeros(0, 3), empty, dirs.new_zeros(0, 3)
+    return tuple(torch.cat(x) for x in zip(*parts))
+
+
+def camera_rays(rig: Rig, device=None, dtype=torch.float32):
+    """The rays that :func:`render` casts, for every camera at once.
+
+    Returns ``valid (K, h, w)`` bool (pixel inside the FoV) and, for the valid pixels in
+    ``valid``'s order, ``origins, dirs: (N, 3)`` in the rig frame (``dtype``): camera centres and
+    the rotated exact unprojections of the pixel centres.
+    """
+    valid, origins, dirs = [], [], []
+    for k, cam in enumerate(rig.cameras):
+        h, w = cam.image_size
+        v, u = torch.meshgrid(torch.arange(h, dtype=torch.float64, device=device),
+                              torch.arange(w, dtype=torch.float64, device=device), indexing="ij")
+        rays = cam.unproject(torch.stack([u, v], -1).reshape(-1, 2))
+        ok = torch.isfinite(rays).all(-1)
+        d = (rays[ok] @ rig.rotations[k].to(rays.device).T).to(dtype)
+        valid.append(ok.reshape(h, w))
+        dirs.append(d)
+        origins.append(rig.translations[k].to(d.device, dtype).expand_as(d))
+    shapes = {tuple(m.shape) for m in valid}
+    if len(shapes) != 1:
+        raise ValueError(f"rig: camera_rays needs one image size for all cameras, got {shapes}")
+    return torch.stack(valid), torch.cat(origins), torch.cat(dirs)
 
 
 def ground_truth(scene: Scene, H: int, W: int, num_indices: int, min_depth: float, phi_max_deg: float = 45.0,

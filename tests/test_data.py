@@ -11,6 +11,7 @@ import torch
 import yaml
 
 import fastsweep as fs
+import fastsweep.data  # noqa: F401  (fs.data)
 from conftest import sample_config
 from fastsweep import synthetic
 
@@ -92,3 +93,227 @@ def test_rig_from_dict_clear_errors():
     del bad["cameras"][2]["pose"]
     with pytest.raises(ValueError, match="camera 2"):
         fs.Rig.from_dict(bad)
+
+
+# ---- synthetic batches ---------------------------------------------------------------------------
+
+def test_synthetic_batch_matches_render_and_ground_truth():
+    rig = synthetic.default_rig(0.08, min_depth=1.0)
+    b = fs.data.synthetic_batch(rig, [3, 11], (12, 48), 32)
+    K, (h, w) = len(rig), rig.cameras[0].image_size
+    assert b["images"].shape == (2, K, 3, h, w) and b["images"].dtype == torch.float32
+    assert b["masks"].shape == (2, K, h, w) and b["masks"].dtype == torch.bool
+    assert b["gt_index"].shape == (2, 12, 48) and b["gt_normals"].shape == (2, 3, 12, 48)
+    assert b["names"] == ["synthetic-3", "synthetic-11"]
+    for i, seed in enumerate((3, 11)):
+        scene = synthetic.random_scene(seed)
+        images, valid = synthetic.render(scene, rig)
+        torch.testing.assert_close(b["images"][i], images.permute(0, 3, 1, 2), rtol=0, atol=1e-6)
+        assert torch.equal(b["masks"][i], ~valid)
+        gt = synthetic.ground_truth(scene, 12, 48, 32, 1.0)
+        torch.testing.assert_close(b["gt_index"][i], gt["index"], rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(b["gt_normals"][i], gt["normals"], rtol=0, atol=1e-6)
+        assert torch.equal(b["valid"][i], gt["valid"])
+    # inverse-depth index from the depth: (D−1)·min_depth/depth, in range, unit normals
+    assert float(b["gt_index"].min()) > 0 and float(b["gt_index"].max()) <= 31
+    torch.testing.assert_close(b["gt_normals"].norm(dim=1), torch.ones(2, 12, 48))
+    # the same seeds give the same batch; other seeds another one
+    again = fs.data.synthetic_batch(rig, [3, 11], (12, 48), 32)
+    assert torch.equal(again["images"], b["images"]) and torch.equal(again["gt_index"], b["gt_index"])
+    other = fs.data.synthetic_batch(rig, [4], (12, 48), 32)
+    assert not torch.equal(other["gt_index"][0], b["gt_index"][0])
+
+
+def test_fov_mask_equals_valid_mask():
+    rigs = [kannala_brandt_rig()] + [fs.Rig.from_omnimvs_config(sample_config(n))
+                                     for n in ("sunny_single", "itbt_sample")]
+    for rig in rigs:
+        for cam in rig.cameras:
+            fast = fs.data.fov_mask(cam, stride=5)
+            assert torch.equal(fast, cam.valid_mask(5))
+            assert 0.2 < float(fast.float().mean()) < 1.0
+
+
+# ---- OmniMVS-format folders ----------------------------------------------------------------------
+
+def _counted_list(t):
+    vals = [float(v) for v in (t.tolist() if hasattr(t, "tolist") else t)]
+    return [len(vals)] + vals
+
+
+def write_omnimvs_folder(root, rig, seeds, gt_size, num_indices, gt_phi_deg=45.0, gt_frames=None,
+                         split_lists=None, img_digits=4):
+    """A tiny dataset in the public format, written by hand (not by fastsweep): PNG images in
+    cam1..camK, config.yaml, two-page GT TIFFs (8-bit thumbnail first, float32 inverse depth
+    second, deflate) in omnidepth_gt_<W>/<frame:05d>.tiff, split lists."""
+    root.mkdir(parents=True, exist_ok=True)
+    cams = []
+    for k, (cam, pose) in enumerate(zip(rig.cameras, rig.poses.tolist())):
+        cams.append({"cam_id": k + 1, "img_dir": f"cam{k + 1}", "model": "ocam", "poly": _counted_list(cam.poly),
+                     "inv_poly": _counted_list(cam.inv_poly), "center": list(cam.center),
+                     "affine": list(cam.affine), "image_size": list(cam.image_size),
+                     "invalid_mask": f"mask{k + 1}.png", "pose": pose, "max_fov": cam.max_fov})
+    cfg = {"config": {"omnimvs_sweep_min_depth": rig.min_depth},
+           "dataset": {"img_fmt": f"cam%d/%0{img_digits}d.png", "start": 1, "step": 1, "end": len(seeds)},
+           "cameras": cams}
+    (root / "config.yaml").write_text(yaml.safe_dump(cfg))
+    H, W = gt_size
+    written = {}
+    for frame, seed in enumerate(seeds, start=1):
+        scene = synthetic.random_scene(seed)
+        images, _ = synthetic.render(scene, rig)
+        for k in range(len(rig)):
+            (root / f"cam{k + 1}").mkdir(exist_ok=True)
+            rgb = (images[k].numpy() * 255).round().astype(np.uint8)
+            cv2.imwrite(str(root / f"cam{k + 1}" / f"{frame:0{img_digits}d}.png"), rgb[..., ::-1])
+            written[(k, frame)] = rgb
+        if gt_frames is not None and frame not in gt_frames:
+            continue
+        gt = synthetic.ground_truth(scene, H, W, num_indices, rig.min_depth, phi_max_deg=gt_phi_deg)
+        inv = (1.0 / gt["depth"].double()).numpy().astype(np.float32)
+        inv[0, :3] = 0.0  # a little "sky" at the border: infinitely far, still valid (index 0)
+        thumb = np.zeros((H // 2, W // 2, 3), np.uint8)
+        gt_dir = root / f"omnidepth_gt_{W}"
+        gt_dir.mkdir(exist_ok=True)
+        assert cv2.imwritemulti(str(gt_dir / f"{frame:05d}.tiff"), [thumb, inv],
+                                [cv2.IMWRITE_TIFF_COMPRESSION, cv2.IMWRITE_TIFF_COMPRESSION_ADOBE_DEFLATE])
+        written[("inv", frame)] = inv
+        written[("normals", frame)] = gt["normals"]
+    for name, frames in (split_lists or {}).items():
+        (root / f"{name}.txt").write_text("".join(f"{f:05d}.png\n" for f in frames))
+    return written
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    rig = synthetic.default_rig(0.08, min_depth=1.0)
+    root = tmp_path_factory.mktemp("omni") / "tinyset"
+    written = write_omnimvs_folder(root, rig, seeds=[5, 6, 7], gt_size=(12, 48), num_indices=32,
+                                   split_lists={"train": [1, 3], "test": [2]})
+    return root, rig, written
+
+
+def test_dataset_loads_fixture_exactly(tiny_dataset):
+    root, rig, written = tiny_dataset
+    ds = fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32)
+    assert len(ds) == 3 and ds.has_gt and ds.frames == [1, 2, 3]
+    assert ds.rig.to_dict()["cameras"][0]["inv_poly"] == rig.to_dict()["cameras"][0]["inv_poly"]
+    s = ds[1]
+    K, (h, w) = len(rig), rig.cameras[0].image_size
+    assert s["images"].shape == (K, 3, h, w) and s["masks"].shape == (K, h, w)
+    for k in range(K):
+        expect = torch.from_numpy(written[(k, 2)]).permute(2, 0, 1).float() / 255
+        expect[:, s["masks"][k]] = 0
+        assert torch.equal(s["images"][k], expect)
+    assert torch.equal(s["masks"], ~rig.valid_masks())
+    inv = written[("inv", 2)].astype(np.float64)
+    expect_index = torch.from_numpy(inv * 31 * 1.0)  # (D−1)·q/q_max with q_max = 1/min_depth = 1
+    torch.testing.assert_close(s["gt_index"].double(), expect_index, rtol=1e-6, atol=1e-6)
+    assert s["valid"].all()  # the sky corner (q = 0) is index 0: valid, not an enclosed hole
+    # SPEC §3 normals from the GT index against the renderer's analytic normals
+    ang = torch.rad2deg(fs.losses.normal_angle(s["gt_normals"][None], written[("normals", 2)][None]))[0]
+    ok = torch.isfinite(ang)
+    assert ok.float().mean() > 0.9 and float(ang[ok].median()) < 3.0
+    b = fs.data.collate([ds[0], ds[2]])
+    assert b["images"].shape == (2, K, 3, h, w) and b["gt_index"].shape == (2, 12, 48)
+    assert b["names"] == ["tinyset/00001", "tinyset/00003"]
+    # split lists of file names
+    assert fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, split="train").frames == [1, 3]
+    assert fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, split="test").frames == [2]
+    assert fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, split=root / "test.txt").frames == [2]
+
+
+def test_dataset_gt_resampled_rows(tmp_path):
+    """A ±90° ground truth (OmniThings/OmniHouse) read at ±45°: each output row is the GT row at
+    its latitude, which at the paper's 160×640 from 320×640 is the official central crop."""
+    rig = synthetic.default_rig(0.06, min_depth=1.0)
+    write_omnimvs_folder(tmp_path / "d", rig, seeds=[9], gt_size=(32, 64), num_indices=32, gt_phi_deg=90.0)
+    inv = fs.data.read_inverse_depth(str(tmp_path / "d" / "omnidepth_gt_64" / "00001.tiff"))
+    assert inv.shape == (32, 64) and inv.dtype == np.float32
+    ds = fs.data.OmniMVSDataset(tmp_path / "d", size=(16, 64), num_indices=32)
+    rows = np.rint((np.arange(16) - 7.5) / 7.5 * 0.5 * 15.5 + 15.5).astype(int)
+    torch.testing.assert_close(ds[0]["gt_index"].double(), torch.from_numpy(inv[rows].astype(np.float64) * 31),
+                               rtol=1e-6, atol=1e-6)
+    # and the resampled GT agrees with ground truth rendered directly at ±45°
+    direct = synthetic.ground_truth(synthetic.random_scene(9), 16, 64, 32, 1.0)["index"]
+    assert float((ds[0]["gt_index"] - direct).abs().median()) < 0.5
+    # the paper's sizes: 320×640 GT -> 160×640 output samples rows 80..239, the official crop
+    H, gh = 160, 320
+    lat = (np.arange(H) - (H - 1) / 2) / ((H - 1) / 2) * 45.0
+    rows = np.rint(lat / 90.0 * ((gh - 1) / 2) + (gh - 1) / 2).astype(int)
+    assert rows.tolist() == list(range(80, 240))
+
+
+def test_dataset_clear_errors(tiny_dataset, tmp_path):
+    root, rig, _ = tiny_dataset
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        fs.data.OmniMVSDataset(tmp_path / "nowhere")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"empty/config\.yaml"):
+        fs.data.OmniMVSDataset(tmp_path / "empty")
+    # a missing camera folder, image, GT file, GT folder and split list, each named
+    import shutil
+
+    def copy(name):
+        dst = tmp_path / name
+        shutil.copytree(root, dst)
+        return dst
+
+    d = copy("nocam")
+    shutil.rmtree(d / "cam3")
+    with pytest.raises(FileNotFoundError, match=r"cam3: image folder of camera 3"):
+        fs.data.OmniMVSDataset(d, size=(12, 48), num_indices=32)
+    d = copy("noimage")
+    (d / "cam2" / "0003.png").unlink()
+    with pytest.raises(FileNotFoundError, match=r"cam2/0003\.png"):
+        fs.data.OmniMVSDataset(d, size=(12, 48), num_indices=32)
+    d = copy("nogtfile")
+    (d / "omnidepth_gt_48" / "00002.tiff").unlink()
+    with pytest.raises(FileNotFoundError, match=r"omnidepth_gt_48/00002\.tiff"):
+        fs.data.OmniMVSDataset(d, size=(12, 48), num_indices=32)
+    d = copy("nogt")
+    shutil.rmtree(d / "omnidepth_gt_48")
+    ds = fs.data.OmniMVSDataset(d, size=(12, 48), num_indices=32)  # predict: no GT needed
+    assert not ds.has_gt and ds[0]["gt_index"] is None and ds[0]["valid"] is None
+    assert fs.data.collate([ds[0]])["gt_normals"] is None
+    with pytest.raises(FileNotFoundError, match=r"omnidepth_gt_48: ground-truth folder not found"):
+        fs.data.OmniMVSDataset(d, size=(12, 48), num_indices=32, require_gt=True)
+    with pytest.raises(FileNotFoundError, match=r"val\.txt"):
+        fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, split="val")
+    # a TIFF without a float page (e.g. only the thumbnail) is refused, not read as depth
+    bad = tmp_path / "thumb.tiff"
+    cv2.imwrite(str(bad), np.zeros((4, 8, 3), np.uint8))
+    with pytest.raises(ValueError, match="no single-channel float page"):
+        fs.data.read_inverse_depth(str(bad))
+
+
+def test_official_splits_and_enclosed_sky_holes(tmp_path):
+    rig = synthetic.default_rig(0.06, min_depth=1.0)
+    root = tmp_path / "omnihouse"
+    write_omnimvs_folder(root, rig, seeds=[1], gt_size=(12, 48), num_indices=32)
+    # official split frames are not on disk here: the loader names the first missing image
+    with pytest.raises(FileNotFoundError, match=r"cam1/2049\.png"):
+        fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, split="test")
+    train, test = fs.data.OFFICIAL_SPLITS["omnithings"]
+    assert len(train) == 4096 + 5120 and test[0] == 4097 and test[-1] == 5120
+    # an enclosed infinite-depth hole (GT noise in the official data) becomes invalid
+    p = root / "omnidepth_gt_48" / "00001.tiff"
+    ok, pages = cv2.imreadmulti(str(p), flags=cv2.IMREAD_UNCHANGED)
+    inv = pages[1].copy()
+    inv[6, 20] = 0.0
+    cv2.imwritemulti(str(p), [pages[0], inv])
+    s = fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32)[0]
+    assert not bool(s["valid"][6, 20]) and int((~s["valid"]).sum()) == 1
+
+
+def test_real_captures_load_without_gt():
+    for name, frames, (h, w) in (("sunny_single", 1, (768, 800)), ("itbt_sample", 3, (1532, 1600))):
+        root = sample_config(name).parent
+        ds = fs.data.OmniMVSDataset(root, size=(160, 640), num_indices=96)
+        assert len(ds) == frames and not ds.has_gt
+        assert ds.rig.min_depth == {"sunny_single": 1.65, "itbt_sample": 0.5}[name]
+        s = ds[len(ds) - 1]
+        assert s["images"].shape == (4, 3, h, w) and s["images"].dtype == torch.float32
+        assert 0.25 < float(s["masks"].float().mean()) < 0.35
+        assert float(s["images"][:, :, ~s["masks"][0]].mean()) > 0.05  # real pixels inside the FoV
+        assert s["gt_index"] is None and s["name"].endswith(f"{frames:05d}")

@@ -1,0 +1,450 @@
+"""The one data module of ``train`` / ``eval`` / ``predict``: batches are dicts.
+
+A batch::
+
+    {"images":     (B, K, 3, h, w) float32 in [0, 1] (0 outside each camera's FoV),
+     "masks":      (B, K, h, w) bool, True = invalid (outside the FoV), or None,
+     "gt_index":   (B, H, W) float32 fractional inverse-depth index (q_min = 0), or None,
+     "valid":      (B, H, W) bool, pixels whose ground truth counts, or None,
+     "gt_normals": (B, 3, H, W) float32 unit normals facing the rig centre (NaN where
+                   undefined: mask the normal loss with ``valid & isfinite``), or None,
+     "names":      list[str]}
+
+Two sources:
+
+* :func:`synthetic_batch` / :class:`SyntheticScenes`: fresh scenes of the embedded generator
+  (:mod:`fastsweep.synthetic`), one seed per scene, ray-cast on the training device. Normals are
+  the *analytic* surface normals of the ray-cast hits (exact, no artefacts at depth edges), not
+  the SPEC §3 normals-from-index that datasets without normals need.
+* :class:`OmniMVSDataset`: OmniMVS-format folders as the public datasets (OmniThings,
+  OmniHouse, Sunny/Cloudy/Sunset) ship them::
+
+      root/config.yaml                       rig (OCam models, poses), omnimvs_sweep_min_depth,
+                                             dataset.img_fmt ("cam%d/%04d.png"), start/step/end
+      root/cam1 .. camK/                     the fisheye images (img_fmt % (cam_id, frame))
+      root/omnidepth_gt_640/00001.tiff       inverse depth in 1/m on the equirect grid, float32
+                                             (optional: predict needs none)
+      root/train.txt, root/test.txt          split lists (optional; see below)
+
+  Ground truth, as the official OmniMVS code reads and writes it (hyu-cvlab/omnimvs-pytorch,
+  ``dataset.py`` ``gt_depth_fmt = 'omnidepth_gt_%d/%05d.tiff'`` and ``utils/image.py``
+  ``writeImageFloat``): a two-page TIFF, page 0 an 8-bit RGB thumbnail (colour-mapped, half
+  size), page 1 the float32 inverse depth in 1/m, one channel, deflate-compressed; the folder
+  is named by the GT width and the file by the frame number with 5 digits whatever the images'
+  format. ``cv2.imread`` reads only the first page (the thumbnail!): pages are read with
+  ``cv2.imreadmulti`` and the float page is taken. Sunny/Cloudy/Sunset GT covers ±45° (160×640),
+  OmniThings/OmniHouse ±90° (320×640, cropped to the central rows for ±45°: here every output row
+  samples the GT row at its latitude, which at 160×640 is exactly that crop). As the official
+  loader does, holes of infinite depth (q < 1e-3, beyond 1 km) enclosed by finite depth
+  (5×5 closing) are invalid; so is any index outside ``[0, D−1]``. A ``.png`` GT (uint16,
+  ``q = value·q_max/65500``, the official quantised form) is read too.
+
+  Split lists: the public archives ship none; the official code hard-codes the frames
+  (``utils/dbhelper.py``): Sunny/Cloudy/Sunset train 1–700, test 701–1000; OmniThings train
+  1–4096 and 5121–10240, test 4097–5120; OmniHouse train 1–2048, test 2049–2560. Unofficial
+  loaders use text lists of file names (``omnithings_train.txt``: ``00001.png`` per line).
+  ``split="train"`` looks for ``root/train.txt`` (also ``root/<name>_train.txt``,
+  ``root/splits/train.txt``), else uses the official ranges when the folder is one of those
+  datasets. A list line is a frame number or a file name / path whose stem is the number.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import weakref
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from . import synthetic
+from .cameras import Rig
+from .geometry import equirect_rays, inverse_depth_to_index, normals_from_index
+
+__all__ = ["SyntheticScenes", "synthetic_batch", "OmniMVSDataset", "collate", "read_inverse_depth", "fov_mask",
+           "OFFICIAL_SPLITS"]
+
+# (train frames, test frames) of the public datasets, as the official OmniMVS code fixes them
+OFFICIAL_SPLITS = {
+    "sunny": (list(range(1, 701)), list(range(701, 1001))),
+    "cloudy": (list(range(1, 701)), list(range(701, 1001))),
+    "sunset": (list(range(1, 701)), list(range(701, 1001))),
+    "omnithings": (list(range(1, 4097)) + list(range(5121, 10241)), list(range(4097, 5121))),
+    "omnihouse": (list(range(1, 2049)), list(range(2049, 2561))),
+}
+
+
+def _min_depth(rig: Rig, min_depth):
+    md = rig.min_depth if min_depth is None else min_depth
+    if md is None:
+        raise ValueError("min_depth: the rig has no min_depth (omnimvs_sweep_min_depth); pass one")
+    return float(md)
+
+
+# ---- synthetic scenes ---------------------------------------------------------------------------
+
+
+class SyntheticScenes:
+    """Fresh scenes of :mod:`fastsweep.synthetic` rendered into ``rig`` on ``device``.
+
+    ``scenes(seeds)`` -> a batch dict (module docstring) with one scene per seed
+    (``random_scene(seed)``): the same seed gives the same scene on every device and run. The
+    camera and equirect rays are computed once here, so a step costs only the ray casts.
+
+    Args:
+        rig: the cameras (one image size for all).
+        size: ``(H, W)`` of the ground truth (the network's output size).
+        num_indices: D, for the inverse-depth index ``(D−1)·min_depth/depth``.
+        min_depth: the sweep's minimum depth (default ``rig.min_depth``).
+    """
+
+    def __init__(self, rig: Rig, size, num_indices: int, device=None, min_depth=None,
+                 phi_max_deg: float = 45.0):
+        self.rig, self.size, self.num_indices = rig, (int(size[0]), int(size[1])), int(num_indices)
+        self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self.min_depth = _min_depth(rig, min_depth)
+        self.phi_max_deg = float(phi_max_deg)
+        valid, self._origins, self._dirs = synthetic.camera_rays(rig, device=self.device)
+        self.valid_pixels = valid  # (K, h, w) True = inside the FoV
+        H, W = self.size
+        self._gt_rays = equirect_rays(H, W, self.phi_max_deg, dtype=torch.float64, device=self.device).reshape(-1, 3)
+
+    def render_scene(self, scene: synthetic.Scene):
+        """One scene: ``images (K, 3, h, w)``, ``gt_index (H, W)``, ``valid (H, W)``,
+        ``gt_normals (3, H, W)`` (what :func:`synthetic.render` / :func:`synthetic.ground_truth` give)."""
+        K, h, w = self.valid_pixels.shape
+        rgb, _, _ = synthetic.cast(scene, self._origins, self._dirs)
+        images = torch.zeros(K * h * w, 3, dtype=torch.float32, device=self.device)
+        images[self.valid_pixels.reshape(-1)] = rgb.to(torch.float32)
+        images = images.reshape(K, h, w, 3).permute(0, 3, 1, 2)
+        H, W = self.size
+        _, t, n = synthetic.cast(scene, torch.zeros_like(self._gt_rays), self._gt_rays)
+        n = torch.where(((n * self._gt_rays).sum(-1) > 0)[:, None], -n, n)  # face the rig centre
+        index = (self.num_indices - 1) * self.min_depth / t
+        return (images, index.reshape(H, W).float(), (t >= self.min_depth).reshape(H, W),
+                n.reshape(H, W, 3).permute(2, 0, 1).float())
+
+    def __call__(self, seeds: Sequence[int]) -> dict:
+        seeds = [int(s) for s in seeds]
+        if not seeds:
+            raise ValueError("seeds: expected at least one seed")
+        parts = [self.render_scene(synthetic.random_scene(s)) for s in seeds]
+        images, index, valid, normals = (torch.stack(x) for x in zip(*parts))
+        masks = (~self.valid_pixels)[None].expand(len(seeds), -1, -1, -1)
+        return {"images": images.contiguous(), "masks": masks.contiguous(), "gt_index": index,
+                "valid": valid, "gt_normals": normals, "names": [f"synthetic-{s}" for s in seeds]}
+
+
+_SCENES_CACHE: "weakref.WeakKeyDictionary[Rig, dict]" = weakref.WeakKeyDictionary()
+
+
+def synthetic_batch(rig: Rig, seeds: Sequence[int], size, num_indices: int, device=None, min_depth=None,
+                    phi_max_deg: float = 45.0) -> dict:
+    """A batch of fresh synthetic scenes, one per seed, rendered on ``device`` (see
+    :class:`SyntheticScenes`; the renderer of each rig/size/device is kept between calls)."""
+    key = (tuple(int(x) for x in size), int(num_indices), str(torch.device(device) if device is not None else "cpu"),
+           min_depth, float(phi_max_deg))
+    per_rig = _SCENES_CACHE.setdefault(rig, {})
+    if key not in per_rig:
+        per_rig[key] = SyntheticScenes(rig, size, num_indices, device=device, min_depth=min_depth,
+                                       phi_max_deg=phi_max_deg)
+    return per_rig[key](seeds)
+
+
+# ---- OmniMVS-format folders ---------------------------------------------------------------------
+
+
+def read_inverse_depth(path: str) -> np.ndarray:
+    """Inverse depth ``(H, W)`` float32 in 1/m from an OmniMVS ground-truth file.
+
+    ``.tif``/``.tiff``: the float page of a (possibly multi-page) TIFF — the official files have
+    an 8-bit thumbnail first, which ``cv2.imread`` would return instead. ``.png``: the official
+    uint16 quantisation, returned as the quantised value (the caller scales it, it needs q_max).
+    """
+    import cv2
+
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: ground-truth file not found")
+    ext = os.path.splitext(path)[1].lower()
+    if ext in (".tif", ".tiff"):
+        ok, pages = cv2.imreadmulti(path, flags=cv2.IMREAD_UNCHANGED)
+        floats = [p for p in (pages if ok else []) if p.dtype in (np.float32, np.float64) and p.ndim == 2]
+        if not floats:
+            kinds = [(p.dtype.name, p.shape) for p in (pages if ok else [])]
+            raise ValueError(f"{path}: no single-channel float page in this TIFF (pages: {kinds})")
+        return floats[0].astype(np.float32)
+    if ext == ".png":
+        img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        if img is None or img.dtype != np.uint16 or img.ndim != 2:
+            raise ValueError(f"{path}: expected a one-channel 16-bit PNG of quantised inverse depth")
+        return img.astype(np.float32)
+    raise ValueError(f"{path}: unknown ground-truth format {ext!r} (expected .tiff, .tif or .png)")
+
+
+def fov_mask(cam, stride: int = 1, device=None) -> torch.Tensor:
+    """``cam.valid_mask(stride)`` in closed form: ``(ceil(h/s), ceil(w/s))`` bool, True inside
+    the FoV.
+
+    Both models' projection radius grows monotonically with the angle from the axis on the valid
+    range, so a pixel is inside ``max_fov`` exactly when its radius (after undoing the affine /
+    intrinsics) is at most the radius at ``max_fov/2`` — the test the exact unprojection makes
+    after its Newton solve. Full-resolution masks of the real rigs cost ~0.01 s this way instead
+    of ~10 s (tested equal to ``valid_mask`` on both real rigs); other models fall back to it.
+    """
+    from .cameras import KannalaBrandtModel, OCamModel
+
+    h, w = cam.image_size
+    v = torch.arange(0, h, stride, dtype=torch.float64, device=device)
+    u = torch.arange(0, w, stride, dtype=torch.float64, device=device)
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    if isinstance(cam, OCamModel):
+        x, y = cam._undo_affine(torch.stack([uu, vv], -1))
+        return torch.sqrt(x * x + y * y) <= cam._rho_max
+    if isinstance(cam, KannalaBrandtModel):
+        yd = (vv - cam.cy) / cam.fy
+        xd = (uu - cam.cx) / cam.fx - cam.alpha * yd
+        return torch.sqrt(xd * xd + yd * yd) <= cam._thetad_max
+    return cam.valid_mask(stride, device=device)
+
+
+def _frame_number(entry: str, where: str) -> int:
+    entry = entry.strip()
+    stem = os.path.splitext(os.path.basename(entry))[0]
+    m = re.search(r"(\d+)$", stem)
+    if m is None:
+        raise ValueError(f"{where}: cannot read a frame number from {entry!r}")
+    return int(m.group(1))
+
+
+def collate(samples: Sequence[dict]) -> dict:
+    """Stack :meth:`OmniMVSDataset.__getitem__` samples into a batch dict (``None`` stays None)."""
+    if not samples:
+        raise ValueError("samples: expected at least one sample")
+    out = {}
+    for key in ("images", "masks", "gt_index", "valid", "gt_normals"):
+        vals = [s[key] for s in samples]
+        if all(v is None for v in vals):
+            out[key] = None
+        elif any(v is None for v in vals):
+            raise ValueError(f"samples: {key!r} is missing in some samples and present in others")
+        else:
+            out[key] = torch.stack(vals)
+    out["names"] = [s["name"] for s in samples]
+    return out
+
+
+class OmniMVSDataset(torch.utils.data.Dataset):
+    """Frames of an OmniMVS-format folder (format in the module docstring).
+
+    Args:
+        root: the folder holding ``config.yaml``.
+        size: ``(H, W)`` of the ground truth returned (the network's output size).
+        num_indices: D, for the inverse-depth index ``(D−1)·q/q_max``, ``q_max = 1/min_depth``.
+        split: None (the config's ``dataset.start..end`` frames, or every frame of ``cam1`` when
+            the config gives no range), ``"train"``/``"test"``/``"val"`` (a list file, else the
+            official split of a public dataset) or the path of a list file.
+        min_depth: overrides the config's ``omnimvs_sweep_min_depth``.
+        require_gt: raise (naming the folder) when there is no ground truth; otherwise frames
+            come without it (``gt_*`` None), as ``predict`` needs.
+        phi_max_deg: half-height of the output grid (the paper's ±45°).
+
+    ``ds[i]``: ``{"images": (K, 3, h, w), "masks": (K, h, w) True = invalid, "gt_index": (H, W)
+    | None, "valid": (H, W) | None, "gt_normals": (3, H, W) | None, "name": str}`` — the batch
+    dict without the batch axis; :func:`collate` stacks them. Missing files and folders raise
+    ``FileNotFoundError`` naming them, when the dataset is built.
+    """
+
+    GT_FOLDER = "omnidepth_gt_{width}"
+    GT_NAME = "{frame:05d}"
+
+    def __init__(self, root, size=(160, 640), num_indices: int = 96, split=None, min_depth=None,
+                 require_gt: bool = False, phi_max_deg: float = 45.0):
+        self.root = os.path.abspath(os.fspath(root))
+        if not os.path.isdir(self.root):
+            raise FileNotFoundError(f"{self.root}: dataset folder not found")
+        config = os.path.join(self.root, "config.yaml")
+        if not os.path.isfile(config):
+            raise FileNotFoundError(f"{config}: OmniMVS config not found (the dataset folder needs config.yaml)")
+        self.rig = Rig.from_omnimvs_config(config)
+        self.size = (int(size[0]), int(size[1]))
+        self.num_indices = int(num_indices)
+        self.min_depth = _min_depth(self.rig, min_depth)
+        self.phi_max_deg = float(phi_max_deg)
+        cfg = self.rig.config
+        ds = cfg.get("dataset") or {}
+        self.img_fmt = ds.get("img_fmt", "cam%d/%04d.png")
+        self.cam_ids = [int(c.get("cam_id", i + 1)) for i, c in enumerate(cfg["cameras"])]
+        for cid in self.cam_ids:
+            folder = os.path.dirname(os.path.join(self.root, self.img_fmt % (cid, 0)))
+            if not os.path.isdir(folder):
+                raise FileNotFoundError(f"{folder}: image folder of camera {cid} not found")
+        self.frames = self._frames(split, ds)
+        if not self.frames:
+            raise ValueError(f"{self.root}: no frames (split={split!r})")
+        for f in self.frames:
+            for cid in self.cam_ids:
+                p = self.image_path(cid, f)
+                if not os.path.isfile(p):
+                    raise FileNotFoundError(f"{p}: image of camera {cid}, frame {f} not found")
+        self.gt_dir = self._find_gt_dir()
+        if self.gt_dir is None and require_gt:
+            raise FileNotFoundError(f"{os.path.join(self.root, self.GT_FOLDER.format(width=self.size[1]))}: "
+                                    "ground-truth folder not found (omnidepth_gt_<W>/ with <frame:05d>.tiff)")
+        if self.gt_dir is not None:
+            for f in self.frames:
+                self.gt_path(f)  # raises naming the first missing file
+        self._masks = None
+
+    # -- listing ----------------------------------------------------------------------------------
+    def image_path(self, cam_id: int, frame: int) -> str:
+        return os.path.join(self.root, self.img_fmt % (cam_id, frame))
+
+    def _frames(self, split, ds) -> list:
+        if split is None:
+            if "start" in ds and "end" in ds:
+                return list(range(int(ds["start"]), int(ds["end"]) + 1, int(ds.get("step", 1))))
+            first = os.path.dirname(self.image_path(self.cam_ids[0], 0))
+            ext = os.path.splitext(self.img_fmt)[1]
+            return sorted(_frame_number(n, first) for n in os.listdir(first) if n.endswith(ext))
+        split = os.fspath(split)
+        if os.path.isfile(split):
+            return self._read_list(split)
+        name = os.path.basename(self.root).lower()
+        candidates = [os.path.join(self.root, f"{split}.txt"), os.path.join(self.root, f"{name}_{split}.txt"),
+                      os.path.join(self.root, "splits", f"{split}.txt")]
+        for c in candidates:
+            if os.path.isfile(c):
+                return self._read_list(c)
+        if name in OFFICIAL_SPLITS and split in ("train", "test"):
+            return list(OFFICIAL_SPLITS[name][0 if split == "train" else 1])
+        raise FileNotFoundError(f"split={split!r}: no list file found (looked for {', '.join(candidates)}) and "
+                                f"{os.path.basename(self.root)!r} is not one of the public datasets "
+                                f"{sorted(OFFICIAL_SPLITS)} whose official split is known")
+
+    @staticmethod
+    def _read_list(path: str) -> list:
+        with open(path) as fh:
+            lines = [ln.split("#")[0].strip() for ln in fh]
+        return [_frame_number(ln, path) for ln in lines if ln]
+
+    def _find_gt_dir(self):
+        preferred = os.path.join(self.root, self.GT_FOLDER.format(width=self.size[1]))
+        if os.path.isdir(preferred):
+            return preferred
+        others = sorted(n for n in os.listdir(self.root)
+                        if re.fullmatch(r"omnidepth_gt_\d+", n) and os.path.isdir(os.path.join(self.root, n)))
+        # the widest ground truth, resampled to the output size
+        return os.path.join(self.root, max(others, key=lambda n: int(n.rsplit("_", 1)[1]))) if others else None
+
+    def gt_path(self, frame: int) -> str:
+        stem = os.path.join(self.gt_dir, self.GT_NAME.format(frame=frame))
+        for ext in (".tiff", ".tif", ".png"):
+            if os.path.isfile(stem + ext):
+                return stem + ext
+        raise FileNotFoundError(f"{stem}.tiff: ground truth of frame {frame} not found")
+
+    # -- loading ----------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @property
+    def has_gt(self) -> bool:
+        return self.gt_dir is not None
+
+    def masks(self) -> torch.Tensor:
+        """``(K, h, w)`` bool, True = invalid: the config's ``invalid_mask`` PNGs where present
+        (nonzero = invalid, as the official code writes them), else derived from the models."""
+        import cv2
+
+        if self._masks is None:
+            out = []
+            for k, c in enumerate(self.rig.config["cameras"]):
+                name = c.get("invalid_mask")
+                path = os.path.join(self.root, name) if name else None
+                img = cv2.imread(path, cv2.IMREAD_GRAYSCALE) if path and os.path.isfile(path) else None
+                if img is not None and tuple(img.shape) == tuple(self.rig.cameras[k].image_size):
+                    out.append(torch.from_numpy(img != 0))
+                else:
+                    out.append(~fov_mask(self.rig.cameras[k]))
+            self._masks = torch.stack(out)
+        return self._masks
+
+    def _images(self, frame: int) -> torch.Tensor:
+        import cv2
+
+        imgs = []
+        for k, cid in enumerate(self.cam_ids):
+            p = self.image_path(cid, frame)
+            img = cv2.imread(p, cv2.IMREAD_COLOR)
+            if img is None:
+                raise FileNotFoundError(f"{p}: image of camera {cid}, frame {frame} could not be read")
+            want = tuple(self.rig.cameras[k].image_size)
+            if img.shape[:2] != want:
+                raise ValueError(f"{p}: image is {img.shape[0]}x{img.shape[1]} (h x w), the config says {want}")
+            imgs.append(torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)))
+        return torch.stack(imgs).permute(0, 3, 1, 2).float().div_(255.0)
+
+    def _ground_truth(self, frame: int):
+        import cv2
+
+        path = self.gt_path(frame)
+        q_max = 1.0 / self.min_depth
+        inv = read_inverse_depth(path)
+        if path.lower().endswith(".png"):
+            inv = inv * (q_max / 65500.0)
+        inv = self._resample(inv, path)
+        # infinite-depth holes enclosed by finite depth are noise (official loader: a 5×5 binary
+        # closing whose erosion reads zeros past the border, so the two border rows are never
+        # holes); here the columns wrap around the 360° panorama instead of meeting a border
+        finite = (inv >= 1e-3).astype(np.uint8)
+        r, kernel = 2, np.ones((5, 5), np.uint8)
+        wrap = np.concatenate([finite[:, -2 * r:], finite, finite[:, :2 * r]], 1)
+        dilated = np.pad(cv2.dilate(wrap, kernel)[:, r:-r], ((r, r), (0, 0)))  # zeros past the rows
+        closed = cv2.erode(dilated, kernel)[r:-r, r:-r].astype(bool)
+        q = torch.from_numpy(inv.astype(np.float64))
+        index = inverse_depth_to_index(q, self.num_indices, self.min_depth)
+        valid = torch.isfinite(index) & (index >= 0) & (index <= self.num_indices - 1)
+        valid &= ~torch.from_numpy(closed & ~finite.astype(bool))
+        normals = normals_from_index(index[None], self.num_indices, self.min_depth,
+                                     phi_max_deg=self.phi_max_deg)[0]
+        return index.float(), valid, normals.float()
+
+    def _resample(self, inv: np.ndarray, path: str) -> np.ndarray:
+        """GT rows/columns -> the output grid, nearest (inverse depth must not blend across
+        edges). The GT's latitude range follows from its shape (same angular step both ways:
+        ±45° at 160×640, ±90° at 320×640); the output row y looks at latitude
+        ``(y − (H−1)/2)/((H−1)/2)·φ_max`` (SPEC §1)."""
+        H, W = self.size
+        gh, gw = inv.shape
+        if (gh, gw) == (H, W) and abs(180.0 * gh / gw - self.phi_max_deg) < 1e-9:
+            return inv
+        gt_phi = 180.0 * gh / gw
+        if gt_phi + 1e-9 < self.phi_max_deg:
+            raise ValueError(f"{path}: ground truth {gh}x{gw} covers ±{gt_phi:g}°, less than the output's "
+                             f"±{self.phi_max_deg:g}°")
+        y = np.arange(H, dtype=np.float64)
+        lat = (y - (H - 1) / 2) / ((H - 1) / 2) * self.phi_max_deg if H > 1 else np.zeros(1)
+        rows = np.rint(lat / gt_phi * ((gh - 1) / 2) + (gh - 1) / 2).astype(np.int64).clip(0, gh - 1)
+        # lon(x) = (x − W/2)/(W/2)·π + π/2 on both grids: column x of W sits on column x·gw/W of gw
+        cols = np.rint(np.arange(W, dtype=np.float64) * gw / W).astype(np.int64) % gw
+        return inv[rows][:, cols]
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"i: frame index {i} out of range for {len(self)} frames")
+        frame = self.frames[i]
+        masks = self.masks()
+        # zero outside the FoV, as the synthetic renderer (and the official loader) leave it
+        images = self._images(frame).masked_fill_(masks[:, None], 0.0)
+        sample = {"images": images, "masks": masks, "gt_index": None, "valid": None,
+                  "gt_normals": None, "name": f"{os.path.basename(self.root)}/{frame:05d}"}
+        if self.gt_dir is not None:
+            sample["gt_index"], sample["valid"], sample["gt_normals"] = self._ground_truth(frame)
+        return sample
+
+    def batches(self, batch_size: int, indices: Sequence[int] | None = None):
+        """Consecutive batches (dicts) of ``indices`` (default: every frame, in order)."""
+        idx = list(range(len(self))) if indices is None else list(indices)
+        for s in range(0, len(idx), batch_size):
+            yield collate([self[j] for j in idx[s:s + batch_size]])
