@@ -1,0 +1,208 @@
+"""``fastsweep train`` at tiny sizes on the CPU: the loss falls, resume continues the same run,
+checkpoints rebuild the network, the CLI, and two-process DDP (gloo) equals one process on the
+combined batch."""
+
+import json
+import os
+import socket
+
+import pytest
+import torch
+import torch.multiprocessing as mp
+
+import fastsweep.data as fsdata
+from fastsweep import synthetic
+from fastsweep.checkpoint import load_checkpoint, load_model
+from fastsweep.train import TrainConfig, _Dist, _SyntheticSource, build_network, compute_loss, main, train
+
+# a network of a few thousand weights on 38×40 images: a step takes ~0.05 s on one core
+TINY = dict(base_channels=2, num_indices=8, size=(8, 32), image_scale=0.05, progress=False)
+
+
+def losses_of(result):
+    return [(r["step"], r["loss"]) for r in result["history"] if r["kind"] == "train"]
+
+
+def test_loss_falls_on_a_repeated_scene(tmp_path):
+    # one scene repeated (scene_pool=1): the network must fit it; the paper's SGD recipe
+    r = train(TrainConfig(out=str(tmp_path), steps=15, batch_size=1, lr=0.01, loss="conf+normal", scene_pool=1,
+                          val_scenes=0, ckpt_every=0, log_every=1, **TINY))
+    ls = [v for _, v in losses_of(r)]
+    assert len(ls) == 15 and all(map(torch.isfinite, torch.tensor(ls)))
+    first, last = sum(ls[:3]) / 3, sum(ls[-3:]) / 3
+    assert last < 0.75 * first, f"loss did not fall: {ls}"
+    assert os.path.isfile(tmp_path / "model.pt") and os.path.isfile(tmp_path / "loss.png")
+
+
+def _same_state(a: dict, b: dict):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def _same_optimizer(a: dict, b: dict):
+    assert a["param_groups"] == b["param_groups"]
+    assert a["state"].keys() == b["state"].keys() and len(a["state"]) > 0
+    for i in a["state"]:
+        for k, v in a["state"][i].items():
+            assert torch.equal(v, b["state"][i][k]) if isinstance(v, torch.Tensor) else v == b["state"][i][k]
+
+
+def test_resume_continues_the_same_run(tmp_path):
+    common = dict(batch_size=1, loss="conf", val_scenes=2, val_every=2, ckpt_every=2, log_every=1, **TINY)
+    full = train(TrainConfig(out=str(tmp_path / "full"), steps=4, keep_checkpoints=True, **common))
+    part = train(TrainConfig(out=str(tmp_path / "part"), steps=2, **common))
+    mid = load_checkpoint(tmp_path / "part" / "checkpoint.pt")
+    ref = load_checkpoint(tmp_path / "full" / "checkpoint-0000002.pt")
+    assert mid["step"] == ref["step"] == 2
+    _same_state(mid["state_dict"], ref["state_dict"])
+    _same_optimizer(mid["optimizer"], ref["optimizer"])
+    assert losses_of(part) == losses_of(full)[:2]
+    # the interrupted run goes on (an extra, later log line must not survive the resume)
+    with open(tmp_path / "part" / "metrics.jsonl", "a") as fh:
+        fh.write(json.dumps({"kind": "train", "step": 3, "loss": -1.0}) + "\n")
+    resumed = train(TrainConfig(out=str(tmp_path / "part"), steps=4, resume="auto", **common))
+    assert resumed["step"] == 4
+    assert losses_of(resumed) == losses_of(full)  # steps 3 and 4 equal the uninterrupted run's, bit for bit
+    end_a, end_b = load_checkpoint(tmp_path / "full" / "checkpoint.pt"), load_checkpoint(tmp_path / "part" / "checkpoint.pt")
+    assert end_a["step"] == end_b["step"] == 4
+    _same_state(end_a["state_dict"], end_b["state_dict"])
+    _same_optimizer(end_a["optimizer"], end_b["optimizer"])
+    assert resumed["last_val"] == full["last_val"]
+    # the losses of the four steps are not all the same (fresh scenes every step)
+    assert len({v for _, v in losses_of(full)}) == 4
+
+
+def test_checkpoint_rebuilds_the_network(tmp_path):
+    r = train(TrainConfig(out=str(tmp_path), steps=2, batch_size=2, loss="conf+normal", val_scenes=2, val_every=0,
+                          ckpt_every=0, log_every=1, **TINY))
+    ckpt = torch.load(tmp_path / "model.pt", weights_only=True)  # plain containers only
+    assert ckpt["format"] == "fastsweep-checkpoint/1" and ckpt["optimizer"] is None and ckpt["step"] == 2
+    assert ckpt["extra"]["train_config"]["loss"] == "conf+normal" and ckpt["model"]["normals"] is True
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["optimizer"] is not None
+    net, ck = load_model(tmp_path / "model.pt")
+    assert not net.training and net.config == ckpt["model"]
+    assert net.rig.to_dict() == synthetic.default_rig(0.05).to_dict()
+    # the rebuilt network reproduces the run's final validation exactly
+    from fastsweep.train import validate
+
+    batch = fsdata.synthetic_batch(net.rig, fsdata.validation_seeds(2), (8, 32), 8)
+    again = validate(net, [batch], 8)
+    assert again == r["last_val"] and set(again) >= {"mae", "rms", "over1", "over3", "over5", "auc_conf", "normal_deg"}
+    with pytest.raises(FileNotFoundError, match="nothing.pt"):
+        load_model(tmp_path / "nothing.pt")
+
+
+def test_cli_trains_on_an_omnimvs_dataset(tmp_path, capsys):
+    from test_data import write_omnimvs_folder
+
+    rig = synthetic.default_rig(0.05, min_depth=1.0)
+    root = tmp_path / "set"
+    write_omnimvs_folder(root, rig, seeds=[1, 2, 3], gt_size=(8, 32), num_indices=8,
+                         split_lists={"train": [1, 2], "test": [3]})
+    out = tmp_path / "run"
+    rc = main(["--data", str(root), "--out", str(out), "--steps", "2", "--batch-size", "2", "--loss", "ent",
+               "--base-channels", "2", "--num-indices", "8", "--size", "32x8", "--val-every", "1",
+               "--log-every", "1", "--no-progress"])
+    assert rc == 0
+    rows = [json.loads(x) for x in open(out / "metrics.jsonl")]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2]
+    assert {r["step"] for r in rows if r["kind"] == "val"} == {0, 1, 2}
+    cfg = json.load(open(out / "config.json"))
+    assert cfg["validation"].endswith("test split") and cfg["train_config"]["loss"] == "ent"
+    assert os.path.isfile(out / "val.png")
+    capsys.readouterr()
+    assert main(["--data", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    assert "missing: dataset folder not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+
+
+# ---- DDP on gloo: two processes, one scene each, against one process on both scenes --------------
+
+def _freeze_bn(net):
+    # Train-mode BatchNorm normalises by each rank's own batch (SyncBatchNorm, which the trainer
+    # uses on CUDA, has no CPU path): with frozen statistics the per-sample computation is the
+    # same in both set-ups, and what is tested is the rest — per-rank scenes, the loss weighting
+    # by the global valid-pixel count, the gradient all-reduce.
+    for m in net.modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+
+
+def _uneven_valid(batch, first_global_index):
+    # scene 0 of the combined batch loses half its valid pixels, so the ranks' counts differ
+    if first_global_index == 0:
+        batch["valid"][0, :, : batch["valid"].shape[-1] // 2] = False
+    return batch
+
+
+def _ddp_worker(rank, world, port, out_dir, cfg_kwargs):
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
+                       "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank)})
+    torch.set_num_threads(1)
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        cfg = TrainConfig(out=out_dir, **cfg_kwargs)
+        dist = _Dist(rank=rank, world=world, local_rank=rank)
+        rig = synthetic.default_rig(cfg.image_scale, min_depth=1.0)
+        torch.manual_seed(cfg.seed)
+        net = build_network(cfg, rig)
+        _freeze_bn(net)
+        ddp = torch.nn.parallel.DistributedDataParallel(net)
+        batch = _uneven_valid(_SyntheticSource(cfg, rig, "cpu", dist).batch(0, 1), rank)
+        out = ddp(batch["images"], batch["masks"], normals=True)
+        loss, parts = compute_loss(out, batch, cfg, dist)
+        loss.backward()
+        if rank == 0:
+            torch.save({"grads": {n: p.grad for n, p in net.named_parameters()},
+                        "parts": {k: v for k, v in parts.items()}, "names": batch["names"]},
+                       os.path.join(out_dir, "ddp_grads.pt"))
+        # and the trainer itself under the torchrun environment: rank 0 writes, world size 2
+        train(dataclasses_replace(cfg, steps=2, log_every=1, val_scenes=1, ckpt_every=0))
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def dataclasses_replace(cfg, **kw):
+    import dataclasses
+
+    return dataclasses.replace(cfg, **kw)
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes_equal_one_process_on_the_combined_batch(tmp_path):
+    kw = dict(batch_size=2, loss="conf+normal", **TINY)
+    mp.spawn(_ddp_worker, args=(2, _free_port(), str(tmp_path), kw), nprocs=2, join=True)
+    ddp = torch.load(tmp_path / "ddp_grads.pt", weights_only=True)
+
+    cfg = TrainConfig(out=str(tmp_path / "single"), **kw)
+    rig = synthetic.default_rig(cfg.image_scale, min_depth=1.0)
+    torch.manual_seed(cfg.seed)
+    net = build_network(cfg, rig)
+    _freeze_bn(net)
+    batch = _uneven_valid(_SyntheticSource(cfg, rig, "cpu", _Dist()).batch(0, 2), 0)
+    assert batch["names"][0] == ddp["names"][0]  # rank 0 rendered scene 0 of the combined batch
+    out = net(batch["images"], batch["masks"], normals=True)
+    loss, parts = compute_loss(out, batch, cfg)
+    loss.backward()
+    for k in ("conf", "normal", "loss"):
+        torch.testing.assert_close(ddp["parts"][k], parts[k], rtol=1e-5, atol=1e-6)
+    grads = dict(net.named_parameters())
+    assert ddp["grads"].keys() == grads.keys()
+    for n, g in ddp["grads"].items():
+        torch.testing.assert_close(g, grads[n].grad, rtol=1e-4, atol=1e-6, msg=n)
+    assert sum(float(g.abs().sum()) for g in ddp["grads"].values()) > 0
+    # without the global-count weighting the means would differ: the test can tell
+    per_rank = [compute_loss(net(batch["images"][i:i + 1], batch["masks"][i:i + 1], normals=True),
+                             {k: (v[i:i + 1] if isinstance(v, torch.Tensor) else v) for k, v in batch.items()},
+                             cfg)[1]["conf"] for i in range(2)]
+    assert abs(float(sum(per_rank) / 2 - parts["conf"])) > 1e-4
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ckpt["step"] == 2 and ckpt["extra"]["world_size"] == 2
