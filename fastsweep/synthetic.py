@@ -26,7 +26,7 @@ from .cameras import OCamModel, Rig
 from .geometry import equirect_rays
 
 __all__ = ["default_rig", "Scene", "random_scene", "render", "ground_truth", "SyntheticFrame", "make_frame", "cast",
-           "camera_rays"]
+           "camera_rays", "SceneBatch"]
 
 _LIGHT = torch.tensor([0.3, -1.0, 0.2], dtype=torch.float64)  # towards the light: above (y is down)
 _LIGHT = _LIGHT / _LIGHT.norm()
@@ -294,6 +294,175 @@ def cast(scene: Scene, origins: torch.Tensor, dirs: torch.Tensor, chunk: int = 1
         empty = dirs.new_zeros(0)
         return dirs.new_zeros(0, 3), empty, dirs.new_zeros(0, 3)
     return tuple(torch.cat(x) for x in zip(*parts))
+
+
+# ---- several scenes in one cast ------------------------------------------------------------------
+# On a GPU a cast is ~2000 small elementwise kernels whatever the ray count, so scenes cast one
+# by one cost launch time, not arithmetic. Scenes of one layout (the same object kinds in the
+# same order, as every random_scene() with default counts) are cast together: each ray carries
+# its scene's index and gathers that scene's parameters. Same formulas as the per-scene path
+# (Scene.intersect / Scene.shade), applied per ray.
+
+
+def _box_rays(o, d, centre, half, R):
+    """:func:`_box` with per-ray ``centre, half (N, 3)`` and box-to-world ``R (N, 3, 3)``."""
+    ol = ((o - centre)[:, :, None] * R).sum(1)  # (o − c) @ R, row vectors
+    dl = (d[:, :, None] * R).sum(1)
+    inv = 1.0 / dl
+    t1 = (-half - ol) * inv
+    t2 = (half - ol) * inv
+    tmin = torch.minimum(t1, t2)
+    tmax = torch.maximum(t1, t2)
+    tn, axis = tmin.max(-1)
+    tf = tmax.min(-1).values
+    hit = (tn <= tf) & (tn > 1e-6)
+    t = torch.where(hit, tn, torch.full_like(tn, math.inf))
+    nl = torch.zeros_like(o)
+    nl.scatter_(-1, axis[:, None], -torch.sign(dl.gather(-1, axis[:, None])))
+    return t, (R * nl[:, None, :]).sum(-1)  # nl @ R.T
+
+
+def _sphere_rays(o, d, centre, radius):
+    oc = o - centre
+    b = (oc * d).sum(-1)
+    c = (oc * oc).sum(-1) - radius * radius
+    disc = b * b - c
+    t = -b - torch.sqrt(disc.clamp_min(0))
+    hit = (disc >= 0) & (t > 1e-6)
+    t = torch.where(hit, t, torch.full_like(t, math.inf))
+    n = (oc + t[:, None] * d) / radius[:, None]
+    return t, n
+
+
+def _panel_rays(o, d, centre, normal, u_axis, half_u, half_v):
+    v_axis = torch.tensor([0.0, 1.0, 0.0], dtype=o.dtype, device=o.device)
+    denom = (d * normal).sum(-1)
+    t = ((centre - o) * normal).sum(-1) / denom
+    p = o + t[:, None] * d - centre
+    inside = ((p * u_axis).sum(-1).abs() <= half_u) & ((p * v_axis).sum(-1).abs() <= half_v)
+    hit = inside & (t > 1e-6) & torch.isfinite(t)
+    t = torch.where(hit, t, torch.full_like(t, math.inf))
+    return t, normal
+
+
+class SceneBatch:
+    """Scenes of one layout, cast together: ``SceneBatch(scenes).cast(o, d, scene)``.
+
+    ``scenes``: :class:`Scene` objects whose object kinds match one by one (every
+    :func:`random_scene` with its default counts does); :meth:`cast` equals
+    :func:`cast` of ``scenes[scene[i]]`` for every ray i, to float rounding.
+    """
+
+    def __init__(self, scenes, device=None, dtype=torch.float32):
+        scenes = list(scenes)
+        if not scenes:
+            raise ValueError("scenes: expected at least one scene")
+        kinds = [ob["kind"] for ob in scenes[0].objects]
+        for sc in scenes[1:]:
+            if [ob["kind"] for ob in sc.objects] != kinds:
+                raise ValueError("scenes: SceneBatch needs scenes of one layout (the same object kinds in order)")
+        sizes = {sc.noise_table.numel() for sc in scenes}
+        if len(sizes) != 1 or (sizes.pop() & (scenes[0].noise_table.numel() - 1)):
+            raise ValueError("scenes: noise tables must have one power-of-two size")
+        self.kinds, self.n = kinds, len(scenes)
+        self.device, self.dtype = device, dtype
+
+        def T(x):
+            return torch.tensor(x, dtype=dtype, device=device)
+
+        self.room_lo = T([sc.room_lo for sc in scenes])
+        self.room_hi = T([sc.room_hi for sc in scenes])
+        self.params = []
+        for i, kind in enumerate(kinds):
+            ps = [sc.objects[i]["params"] for sc in scenes]
+            if kind == "box":
+                R = [[[math.cos(p["yaw"]), 0.0, math.sin(p["yaw"])], [0.0, 1.0, 0.0],
+                      [-math.sin(p["yaw"]), 0.0, math.cos(p["yaw"])]] for p in ps]
+                self.params.append({"centre": T([p["centre"] for p in ps]), "half": T([p["half"] for p in ps]),
+                                    "R": T(R)})
+            elif kind == "sphere":
+                self.params.append({"centre": T([p["centre"] for p in ps]), "radius": T([p["radius"] for p in ps])})
+            else:
+                self.params.append({k: T([p[k] for p in ps]) for k in ("centre", "normal", "u_axis", "half_u",
+                                                                       "half_v")})
+        self.colours = T([[sc.room_colour] + [ob["colour"] for ob in sc.objects] for sc in scenes])  # (S, n+1, 3)
+        self.table_size = scenes[0].noise_table.numel()
+        self.tables = torch.stack([sc.noise_table for sc in scenes]).to(device, dtype).reshape(-1)
+
+    def intersect(self, o, d, scene):
+        lo, hi = self.room_lo[scene], self.room_hi[scene]
+        t, n = _room(o, d, lo, hi)
+        sid = torch.zeros(o.shape[0], dtype=torch.long, device=o.device)
+        for i, (kind, p) in enumerate(zip(self.kinds, self.params), start=1):
+            q = {k: v[scene] for k, v in p.items()}
+            if kind == "box":
+                ti, ni = _box_rays(o, d, q["centre"], q["half"], q["R"])
+            elif kind == "sphere":
+                ti, ni = _sphere_rays(o, d, q["centre"], q["radius"])
+            else:
+                ti, ni = _panel_rays(o, d, q["centre"], q["normal"], q["u_axis"], q["half_u"], q["half_v"])
+            closer = ti < t
+            t = torch.where(closer, ti, t)
+            n = torch.where(closer[:, None], ni, n)
+            sid = torch.where(closer, torch.full_like(sid, i), sid)
+        return t, n, sid
+
+    def _noise(self, p, freq, salt, base):
+        q = p * freq
+        i = torch.floor(q)
+        f = q - i
+        s = f * f * (3 - 2 * f)
+        i = i.long()
+        acc = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    h = ((i[:, 0] + dx) * 73856093) ^ ((i[:, 1] + dy) * 19349663) ^ ((i[:, 2] + dz) * 83492791) ^ salt
+                    val = self.tables[base + (h & (self.table_size - 1))]
+                    wx = s[:, 0] if dx else 1 - s[:, 0]
+                    wy = s[:, 1] if dy else 1 - s[:, 1]
+                    wz = s[:, 2] if dz else 1 - s[:, 2]
+                    acc = acc + val * wx * wy * wz
+        return acc
+
+    def shade(self, p, n, sid, scene):
+        base_colour = self.colours[scene, sid]
+        salts = torch.tensor([7919 * (k + 1) for k in range(len(self.kinds) + 1)], device=p.device)
+        salt = salts[sid]
+        base = scene * self.table_size
+        fbm = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
+        amp, tot = 1.0, 0.0
+        for octave, freq in enumerate((1.1, 2.3, 4.9, 9.7)):
+            fbm = fbm + amp * self._noise(p + 0.37 * octave, freq, int(octave * 1013), base)
+            tot += amp
+            amp *= 0.7
+        fbm = ((fbm / tot - 0.5) * 2.2 + 0.5).clamp(0, 1)
+        ang = salt.to(p.dtype) * 0.618
+        stripe_dir = torch.stack([torch.cos(ang), 0.5 * torch.sin(3 * ang), torch.sin(ang)], -1)
+        stripes = 0.5 + 0.5 * torch.sin(9.0 * (p * stripe_dir).sum(-1) + 4.0 * fbm)
+        tex = 0.15 + 0.75 * fbm + 0.1 * stripes
+        light = 0.45 + 0.55 * (n * _LIGHT.to(p.device, p.dtype)).sum(-1).clamp_min(0)
+        rgb = base_colour * tex[:, None] * light[:, None]
+        tint = torch.stack([self._noise(p, 1.7, 555 + 97 * c, base) + 0.5 * self._noise(p, 3.9, 777 + 31 * c, base)
+                            for c in range(3)], -1) / 1.5
+        tint = 0.45 * (tint - 0.5) * light[:, None]
+        return (rgb + tint).clamp(0, 1)
+
+    def cast(self, origins, dirs, scene, chunk: int = 1 << 21):
+        """Rays ``origins, dirs (N, 3)`` of scenes ``scene (N,)`` long -> colour ``(N, 3)``,
+        distance ``(N,)``, outward normal ``(N, 3)`` (as :func:`cast`)."""
+        if origins.shape != dirs.shape or dirs.ndim != 2 or dirs.shape[-1] != 3 or scene.shape != dirs.shape[:1]:
+            raise ValueError(f"origins, dirs, scene: expected (N, 3), (N, 3), (N,), got {tuple(origins.shape)}, "
+                             f"{tuple(dirs.shape)}, {tuple(scene.shape)}")
+        if dirs.dtype != self.dtype:
+            raise ValueError(f"dirs: expected {self.dtype} like the SceneBatch, got {dirs.dtype}")
+        outs = []
+        for s in range(0, dirs.shape[0], chunk):
+            o, d, sc = origins[s:s + chunk], dirs[s:s + chunk], scene[s:s + chunk]
+            t, n, sid = self.intersect(o, d, sc)
+            p = o + t[:, None] * d
+            outs.append((self.shade(p, n, sid, sc), t, n))
+        return tuple(torch.cat(x) for x in zip(*outs))
 
 
 def camera_rays(rig: Rig, device=None, dtype=torch.float32):

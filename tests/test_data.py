@@ -97,9 +97,10 @@ def test_rig_from_dict_clear_errors():
 
 # ---- synthetic batches ---------------------------------------------------------------------------
 
-def test_synthetic_batch_matches_render_and_ground_truth():
+@pytest.mark.parametrize("batched", [False, True], ids=["per-scene", "scene-batch"])
+def test_synthetic_batch_matches_render_and_ground_truth(batched):
     rig = synthetic.default_rig(0.08, min_depth=1.0)
-    b = fs.data.synthetic_batch(rig, [3, 11], (12, 48), 32)
+    b = fs.data.synthetic_batch(rig, [3, 11], (12, 48), 32, batched=batched)
     K, (h, w) = len(rig), rig.cameras[0].image_size
     assert b["images"].shape == (2, K, 3, h, w) and b["images"].dtype == torch.float32
     assert b["masks"].shape == (2, K, h, w) and b["masks"].dtype == torch.bool
@@ -108,7 +109,8 @@ def test_synthetic_batch_matches_render_and_ground_truth():
     for i, seed in enumerate((3, 11)):
         scene = synthetic.random_scene(seed)
         images, valid = synthetic.render(scene, rig)
-        torch.testing.assert_close(b["images"][i], images.permute(0, 3, 1, 2), rtol=0, atol=1e-6)
+        # float32 rays: the batched box transform rounds differently (~3e-6, far below 1/255)
+        torch.testing.assert_close(b["images"][i], images.permute(0, 3, 1, 2), rtol=0, atol=2e-5)
         assert torch.equal(b["masks"][i], ~valid)
         gt = synthetic.ground_truth(scene, 12, 48, 32, 1.0)
         torch.testing.assert_close(b["gt_index"][i], gt["index"], rtol=1e-6, atol=1e-6)
@@ -118,10 +120,26 @@ def test_synthetic_batch_matches_render_and_ground_truth():
     assert float(b["gt_index"].min()) > 0 and float(b["gt_index"].max()) <= 31
     torch.testing.assert_close(b["gt_normals"].norm(dim=1), torch.ones(2, 12, 48))
     # the same seeds give the same batch; other seeds another one
-    again = fs.data.synthetic_batch(rig, [3, 11], (12, 48), 32)
+    again = fs.data.synthetic_batch(rig, [3, 11], (12, 48), 32, batched=batched)
     assert torch.equal(again["images"], b["images"]) and torch.equal(again["gt_index"], b["gt_index"])
-    other = fs.data.synthetic_batch(rig, [4], (12, 48), 32)
+    other = fs.data.synthetic_batch(rig, [4], (12, 48), 32, batched=batched)
     assert not torch.equal(other["gt_index"][0], b["gt_index"][0])
+
+
+def test_scene_batch_refuses_mixed_layouts_and_matches_cast():
+    a, b = synthetic.random_scene(1), synthetic.random_scene(2, n_boxes=2)
+    with pytest.raises(ValueError, match="one layout"):
+        synthetic.SceneBatch([a, b])
+    rig = synthetic.default_rig(0.05)
+    _, o, d = synthetic.camera_rays(rig, dtype=torch.float64)
+    sb = synthetic.SceneBatch([a, synthetic.random_scene(7)], dtype=torch.float64)
+    which = torch.arange(d.shape[0]) % 2  # rays of the two scenes interleaved
+    rgb, t, n = sb.cast(o, d, which)
+    for k, sc in enumerate((a, synthetic.random_scene(7))):
+        r_rgb, r_t, r_n = synthetic.cast(sc, o[which == k], d[which == k])
+        torch.testing.assert_close(rgb[which == k], r_rgb, rtol=0, atol=1e-12)
+        torch.testing.assert_close(t[which == k], r_t, rtol=1e-12, atol=0)
+        torch.testing.assert_close(n[which == k], r_n, rtol=0, atol=1e-12)
 
 
 def test_fov_mask_equals_valid_mask():
@@ -129,8 +147,8 @@ def test_fov_mask_equals_valid_mask():
                                      for n in ("sunny_single", "itbt_sample")]
     for rig in rigs:
         for cam in rig.cameras:
-            fast = fs.data.fov_mask(cam, stride=5)
-            assert torch.equal(fast, cam.valid_mask(5))
+            fast = fs.data.fov_mask(cam, stride=7)
+            assert torch.equal(fast, cam.valid_mask(7))
             assert 0.2 < float(fast.float().mean()) < 1.0
 
 
