@@ -1,0 +1,195 @@
+"""Building blocks of :class:`~fastsweep.nn.OmniMVSNet`: convolutions whose columns wrap around
+(the equirect panorama is 360°), the separable 3D convolutions, the 2D residual block.
+
+Wrap-around along x without a padded copy: the convolution runs with zero padding along x (the
+native cuDNN path), then the few border columns whose taps cross the seam are recomputed from a
+narrow slab of wrapped columns and written over the zero-padded ones. ``F.pad(mode="circular")``
+would give the same numbers but copy every volume once more — and keep that copy alive for the
+backward — which at the paper's sizes is ~0.6 GB per 3D convolution at batch 4.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "SepConv3d", "SepConvTranspose3d", "ResBlock2d"]
+
+
+def _fix_conv_edges(out: Tensor, x: Tensor, conv, weight: Tensor, bias, stride, padding) -> Tensor:
+    """Overwrite, in ``out`` (the zero-padded convolution of ``x``), the columns whose window
+    crosses the seam with the circular result. ``conv(slab, weight, bias, stride, padding)`` is
+    ``F.conv2d``/``F.conv3d`` with ``padding`` zero along x."""
+    kw, s, p = weight.shape[-1], stride[-1], padding[-1]
+    W, Wo = x.shape[-1], out.shape[-1]
+    pad = tuple(padding[:-1]) + (0,)
+    # Each slab yields one column more than it must: CPU bfloat16 convolutions with stride 2 and
+    # an output of width 1 return wrong numbers (torch 2.13, measured), width 2 is right.
+    nl = -(-p // s)  # left columns j < p/s read x[-1], x[-2], ...
+    if nl:
+        slab = torch.cat([x[..., W - p:], x[..., :s * nl - p + kw]], -1)
+        out[..., :nl] = conv(slab, weight, bias, stride, pad)[..., :nl]
+    jr = -(-(W + p - kw + 1) // s)  # first right column whose window passes x[W-1]
+    if jr < Wo:
+        slab = torch.cat([x[..., s * (jr - 1) - p:], x[..., :s * (Wo - 1) - p + kw - W]], -1)
+        out[..., jr:] = conv(slab, weight, bias, stride, pad)[..., 1:]
+    return out
+
+
+class _WrapConvMixin:
+    """Convolution with circular padding along x (the last axis), zero padding elsewhere."""
+
+    def _check_wrap(self):
+        if not self.wrap_x:
+            return
+        if isinstance(self.padding, str) or self.padding_mode != "zeros":
+            raise ValueError(f"{type(self).__name__}: wrap_x needs numeric padding with padding_mode='zeros', got "
+                             f"padding={self.padding!r}, padding_mode={self.padding_mode!r}")
+        kw, p = self.kernel_size[-1], self.padding[-1]
+        if self.dilation[-1] != 1 or self.groups != 1 or p > kw - 1:
+            raise ValueError(f"{type(self).__name__}: wrap_x needs dilation 1, groups 1 and padding < kernel "
+                             f"along x, got kernel {self.kernel_size}, padding {self.padding}, "
+                             f"dilation {self.dilation}, groups {self.groups}")
+
+    def _wrap_forward(self, x: Tensor, conv) -> Tensor:
+        out = self._conv_forward(x, self.weight, self.bias)
+        if not self.wrap_x or self.padding[-1] == 0:
+            return out
+        if x.shape[-1] < 2 * self.kernel_size[-1] + 2 * self.stride[-1]:
+            # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
+            p, W = self.padding[-1], x.shape[-1]
+            xp = x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W)
+            return conv(xp, self.weight, self.bias, self.stride, tuple(self.padding[:-1]) + (0,))
+        return _fix_conv_edges(out, x, conv, self.weight, self.bias, self.stride, self.padding)
+
+
+class WrapConv2d(_WrapConvMixin, nn.Conv2d):
+    """``nn.Conv2d`` whose columns wrap around (``wrap_x=True``); rows keep zero padding.
+
+    ``forward(x)``: ``(B, C_in, H, W)`` -> ``(B, C_out, H', W')``, as ``nn.Conv2d`` would give on
+    the circularly padded input.
+    """
+
+    def __init__(self, *args, wrap_x: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.wrap_x = bool(wrap_x)
+        self._check_wrap()
+
+    def forward(self, x: Tensor) -> Tensor:
+        def conv(t, w, b, s, p):
+            return F.conv2d(t, w, b, s, p, self.dilation, self.groups)
+
+        return self._wrap_forward(x, conv)
+
+
+class WrapConv3d(_WrapConvMixin, nn.Conv3d):
+    """``nn.Conv3d`` whose x axis (the last one) wraps around; D and H keep zero padding.
+
+    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D', H', W')``.
+    """
+
+    def __init__(self, *args, wrap_x: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.wrap_x = bool(wrap_x)
+        self._check_wrap()
+
+    def forward(self, x: Tensor) -> Tensor:
+        def conv(t, w, b, s, p):
+            return F.conv3d(t, w, b, s, p, self.dilation, self.groups)
+
+        return self._wrap_forward(x, conv)
+
+
+class WrapConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d`` doubling x (kernel 3, stride 2, padding 1, output padding 1 along x)
+    whose x axis wraps around: input column i lands on output column 2i, and the last output
+    column takes its right neighbour from column 0.
+
+    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D', H', 2W)``.
+    """
+
+    def __init__(self, *args, wrap_x: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.wrap_x = bool(wrap_x)
+        along_x = (self.kernel_size[-1], self.stride[-1], self.padding[-1], self.output_padding[-1])
+        if self.wrap_x and (along_x != (3, 2, 1, 1) or self.dilation[-1] != 1 or self.groups != 1):
+            raise ValueError("WrapConvTranspose3d: wrap_x supports kernel 3, stride 2, padding 1, output_padding 1 "
+                             f"along x (dilation 1, groups 1), got (kernel, stride, padding, output_padding) = {along_x}")
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = F.conv_transpose3d(x, self.weight, self.bias, self.stride, self.padding, self.output_padding,
+                                 self.groups, self.dilation)
+        if self.wrap_x:
+            # the only output column that lost a tap to the zero padding is the last one (2W − 1):
+            # it gets x[W−1]·w[2] + x[0]·w[0]; a width-2 slab [x[W−1], x[0]] produces it at column 2
+            slab = torch.cat([x[..., -1:], x[..., :1]], -1)
+            pad = tuple(self.padding[:-1]) + (0,)
+            opad = tuple(self.output_padding[:-1]) + (0,)
+            edge = F.conv_transpose3d(slab, self.weight, self.bias, self.stride, pad, opad, self.groups, self.dilation)
+            out[..., -1:] = edge[..., 2:3]
+        return out
+
+
+class SepConv3d(nn.Module):
+    """A 3D convolution separated into a 3×3×1 spatial kernel (over H, W) and a 1×1×17 kernel
+    along the inverse-depth axis D, then BatchNorm and ELU (the paper's 3D blocks).
+
+    Args:
+        in_channels, out_channels: channel counts (the intermediate has ``out_channels``).
+        stride: 1, or 2 to halve D, H and W (output ``ceil(n/2)``; output j sits on input 2j).
+        depth_kernel: taps along D (17).
+        wrap_x: columns wrap around (360° panorama).
+
+    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D/s, H/s, W/s)``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, depth_kernel: int = 17,
+                 wrap_x: bool = True):
+        super().__init__()
+        self.spatial = WrapConv3d(in_channels, out_channels, (1, 3, 3), stride=(1, stride, stride),
+                                  padding=(0, 1, 1), bias=False, wrap_x=wrap_x)
+        self.depth = nn.Conv3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(stride, 1, 1),
+                               padding=(depth_kernel // 2, 0, 0), bias=False)
+        self.bn = nn.BatchNorm3d(out_channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        # in-place ELU: its backward needs only its output, so BN's output is not kept twice
+        return F.elu(self.bn(self.depth(self.spatial(x))), inplace=True)
+
+
+class SepConvTranspose3d(nn.Module):
+    """The decoder's up-sampling: transposed 3×3×1 (H, W doubled) and 1×1×17 (D doubled)
+    kernels, BatchNorm, ELU. Input voxel (d, y, x) lands on output (2d, 2y, 2x).
+
+    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, 2D, 2H, 2W)``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, depth_kernel: int = 17, wrap_x: bool = True):
+        super().__init__()
+        self.spatial = WrapConvTranspose3d(in_channels, out_channels, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1),
+                                           output_padding=(0, 1, 1), bias=False, wrap_x=wrap_x)
+        self.depth = nn.ConvTranspose3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(2, 1, 1),
+                                        padding=(depth_kernel // 2, 0, 0), output_padding=(1, 0, 0), bias=False)
+        self.bn = nn.BatchNorm3d(out_channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.elu(self.bn(self.depth(self.spatial(x))), inplace=True)
+
+
+class ResBlock2d(nn.Module):
+    """Two 3×3 convolutions (dilated by ``dilation``) with BatchNorm, ReLU and an identity skip.
+
+    ``forward(x)``: ``(N, C, h, w)`` -> ``(N, C, h, w)``.
+    """
+
+    def __init__(self, channels: int, dilation: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False)
+        self.bn2 = nn.BatchNorm2d(channels)
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.bn1(self.conv1(x)), inplace=True)
+        return F.relu(self.bn2(self.conv2(y)) + x, inplace=True)
