@@ -17,6 +17,7 @@ import math
 
 import torch
 
+from . import _validate
 from .cameras import Rig
 
 __all__ = [
@@ -29,6 +30,7 @@ __all__ = [
     "sweep_grid",
     "index_to_points",
     "normals_from_index",
+    "normals_from_index_plane_fit",
 ]
 
 
@@ -153,3 +155,89 @@ def normals_from_index(index: torch.Tensor, num_indices: int, min_depth: float,
     flip = (n * P).sum(-1, keepdim=True) > 0
     n = torch.where(flip, -n, n)
     return n.permute(0, 3, 1, 2)
+
+
+def _window_sums(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Sums of ``(B, C, H, W)`` over ``window × window`` neighbourhoods: columns wrap (360°),
+    rows past the border contribute nothing (the window is cut off, not padded with copies)."""
+    r = window // 2
+    B, C, H, W = x.shape
+    cols = torch.arange(-r, W + r, device=x.device) % W  # any W, even one narrower than the window
+    x = torch.nn.functional.pad(x[..., cols], (0, 0, r, r))
+    box = torch.ones(1, 1, window, 1, dtype=x.dtype, device=x.device)
+    x = torch.nn.functional.conv2d(x.reshape(B * C, 1, H + 2 * r, W + 2 * r), box)
+    return torch.nn.functional.conv2d(x, box.transpose(2, 3)).reshape(B, C, H, W)
+
+
+def normals_from_index_plane_fit(index: torch.Tensor, num_indices: int, min_depth: float,
+                                 max_depth: float = float("inf"), phi_max_deg: float = 45.0,
+                                 window: int = 11, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """The paper's baseline normals: the least-squares plane of the 3D points in a
+    ``window × window`` neighbourhood of an index map (SPEC §3; paper: 11×11).
+
+    Args:
+        index: ``(B, H, W)`` fractional inverse-depth index (float16/bfloat16/float32/float64).
+        num_indices, min_depth, max_depth, phi_max_deg: the index's hypotheses and equirect grid.
+        window: odd side of the neighbourhood.
+        valid: optional ``(B, H, W)`` bool; pixels outside it take no part in any fit.
+
+    Returns:
+        ``(B, 3, H, W)`` unit normals in the index's dtype (float32 for half inputs), rig frame,
+        facing the rig centre (``n·p < 0`` at the pixel's own point ``p``). NaN where undefined:
+        the pixel's own point is at infinity (index ≤ 0), non-finite or outside ``valid``, fewer
+        than 3 points of the window are usable, or the usable points lie on a line.
+
+    The fit is the eigenvector of the smallest eigenvalue of the points' 3×3 covariance (total
+    least squares: distances measured perpendicular to the plane), computed in float64 from
+    window sums of the first and second moments. Columns wrap around the 360° panorama; at the
+    top and bottom rows the window is cut off at the border (an 11×11 window on row 0 holds the
+    6×11 points that exist), so no point is counted twice. Points at infinity and invalid pixels
+    are left out of every window they fall in. Differentiable in ``index`` where defined (the
+    undefined pixels get a zero gradient, never NaN).
+    """
+    _validate.check_float("index", index, "(B, H, W)")
+    if index.ndim != 3:
+        raise ValueError(f"index: expected shape (B, H, W), got {tuple(index.shape)}")
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window: expected an odd size >= 3, got {window}")
+    if valid is not None and (valid.shape != index.shape or valid.dtype != torch.bool):
+        raise ValueError(f"valid: expected a bool tensor of shape {tuple(index.shape)}, got "
+                         f"{getattr(valid, 'dtype', type(valid).__name__)} {tuple(getattr(valid, 'shape', ()))}")
+    out_dtype = index.dtype if index.dtype in (torch.float32, torch.float64) else torch.float32
+    B, H, W = index.shape
+    q = index_to_inverse_depth(index.double(), num_indices, min_depth, max_depth)
+    ok = torch.isfinite(q) & (q > 0)
+    if valid is not None:
+        ok = ok & valid.to(ok.device)
+    # 1/q only where defined: a where() after the division would send NaN gradients back
+    depth = 1.0 / torch.where(ok, q, torch.ones_like(q))
+    rays = equirect_rays(H, W, phi_max_deg, dtype=torch.float64, device=index.device)
+    P = torch.where(ok[..., None], rays[None] * depth[..., None], torch.zeros_like(rays[None]))  # (B, H, W, 3)
+    w = ok.double()
+    x, y, z = P.unbind(-1)
+    moments = torch.stack([w, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z], 1)
+    S = _window_sums(moments, window)
+    n = S[:, 0]
+    enough = ok & (n >= 3)
+    n_safe = torch.where(enough, n, torch.ones_like(n))
+    m = S[:, 1:4] / n_safe[:, None]  # (B, 3, H, W) window means
+    i, j = torch.triu_indices(3, 3)
+    second = torch.zeros(B, 3, 3, H, W, dtype=torch.float64, device=index.device)
+    second[:, i, j] = S[:, 4:] / n_safe[:, None]
+    second[:, j, i] = S[:, 4:] / n_safe[:, None]
+    cov = second - m[:, :, None] * m[:, None, :]
+    cov = cov.permute(0, 3, 4, 1, 2)  # (B, H, W, 3, 3)
+    # undefined pixels get a harmless matrix with distinct eigenvalues, so that eigh's backward
+    # (which divides by eigenvalue gaps) stays finite there
+    spare = torch.diag(torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64, device=index.device))
+    cov = torch.where(enough[..., None, None], cov, spare)
+    evals, evecs = torch.linalg.eigh(cov)
+    normal = evecs[..., 0]  # (B, H, W, 3), smallest eigenvalue first
+    # collinear points: the two smallest eigenvalues both vanish against the largest
+    scale = evals[..., 2].detach().clamp_min(torch.finfo(torch.float64).tiny)
+    planar = evals[..., 1].detach() > 1e-10 * scale
+    defined = enough & planar
+    facing = (normal * P).sum(-1, keepdim=True) > 0
+    normal = torch.where(facing, -normal, normal)
+    normal = torch.where(defined[..., None], normal, torch.full_like(normal, float("nan")))
+    return normal.permute(0, 3, 1, 2).to(out_dtype)

@@ -12,7 +12,10 @@ import math
 import torch
 import torch.nn.functional as F
 
-__all__ = ["smooth_l1", "confidence_loss", "entropy_loss", "normal_loss", "normal_angle"]
+from .geometry import normals_from_index_plane_fit
+
+__all__ = ["smooth_l1", "confidence_loss", "entropy_loss", "normal_loss", "normal_angle",
+           "plane_fit_normal_loss"]
 
 
 def _masked_mean(term: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -60,3 +63,20 @@ def normal_loss(normals, gt_normals, valid) -> torch.Tensor:
     """``L_normal``: the mean angle between predicted and ground-truth normals, a scalar."""
     gt = torch.where(valid.to(torch.bool)[:, None], gt_normals.to(normals.dtype), normals.detach())
     return _masked_mean(normal_angle(normals, gt), valid)
+
+
+def plane_fit_normal_loss(index, gt_normals, valid, num_indices: int, min_depth: float,
+                          max_depth: float = float("inf"), phi_max_deg: float = 45.0,
+                          window: int = 11) -> torch.Tensor:
+    """``L_normal`` of the paper's baseline normals: the mean angle (radians) between the 11×11
+    plane-fit normals of the index map (:func:`fastsweep.geometry.normals_from_index_plane_fit`)
+    and ``gt_normals (B, 3, H, W)``, over the ``valid (B, H, W)`` pixels where the fit is
+    defined; a scalar, differentiable in ``index (B, H, W)`` (a geometric regulariser for a
+    network without a normal head)."""
+    n = normals_from_index_plane_fit(index, num_indices, min_depth, max_depth, phi_max_deg, window)
+    defined = valid.to(torch.bool) & torch.isfinite(n).all(1) & torch.isfinite(gt_normals).all(1)
+    # the undefined pixels hold NaN: swap in a constant, so that no NaN reaches a gradient
+    filler = torch.tensor([0.0, 0.0, 1.0], dtype=n.dtype, device=n.device)[None, :, None, None]
+    n = torch.where(defined[:, None], n, filler)
+    gt = torch.where(defined[:, None], gt_normals.to(n.dtype), filler)
+    return normal_loss(n, gt, defined)

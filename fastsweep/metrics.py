@@ -10,7 +10,8 @@ import math
 
 import torch
 
-__all__ = ["percent_error", "index_errors", "auc", "opt_auc", "outlier_ratio", "combined_confidence"]
+__all__ = ["percent_error", "index_errors", "auc", "opt_auc", "outlier_ratio", "combined_confidence",
+           "normal_errors"]
 
 
 def percent_error(index: torch.Tensor, gt_index: torch.Tensor, num_indices: int) -> torch.Tensor:
@@ -88,3 +89,51 @@ def opt_auc(outlier_ratio: float) -> float:
 def combined_confidence(confidence, prob_at_index, alpha: float = 1.0, beta: float = 1e-6):
     """``γ_{α,β} = ĉ^α·p̂^β`` (paper: α = 1, β ∈ {1e−6, 1e−3}); same shape as the inputs."""
     return confidence.pow(alpha) * prob_at_index.pow(beta)
+
+
+NORMAL_THRESHOLDS_DEG = (11.25, 22.5, 30.0)
+
+
+def _median(x: torch.Tensor) -> torch.Tensor:
+    """The median of a 1-D tensor, the mean of the two middle values for an even count
+    (``torch.median`` returns the lower one)."""
+    s = torch.sort(x).values
+    k = s.numel()
+    return s[k // 2] if k % 2 else 0.5 * (s[k // 2 - 1] + s[k // 2])
+
+
+def normal_errors(normals: torch.Tensor, gt_normals: torch.Tensor, valid=None) -> dict:
+    """Angle errors of normals ``(B, 3, H, W)`` against ground truth ``(B, 3, H, W)``, in degrees.
+
+    The surface-normal literature's measures (the paper shows its normals only as pictures):
+    ``{"mean", "median", "rmse"}`` of the per-pixel angle ``atan2(‖n̂ × n*‖, n̂·n*)`` and
+    ``"under11.25"``, ``"under22.5"``, ``"under30"``: the share (in %) of pixels within that
+    angle. Taken over the ``valid`` ``(B, H, W)`` pixels where both normals are finite;
+    ``"coverage"`` is that share (in %) of the valid pixels with a finite ground truth — the
+    plane fit leaves pixels undefined (NaN), and they are not counted as errors. Normals need not
+    be unit length (the angle does not depend on it).
+    """
+    if normals.ndim != 4 or normals.shape[1] != 3:
+        raise ValueError(f"normals: expected shape (B, 3, H, W), got {tuple(normals.shape)}")
+    if gt_normals.shape != normals.shape:
+        raise ValueError(f"gt_normals: expected shape {tuple(normals.shape)}, got {tuple(gt_normals.shape)}")
+    n, g = normals.double(), gt_normals.double()
+    valid = _valid(valid, n[:, 0]) & torch.isfinite(g).all(1)
+    defined = valid & torch.isfinite(n).all(1)
+    keys = ("mean", "median", "rmse") + tuple(f"under{t:g}" for t in NORMAL_THRESHOLDS_DEG)
+    total = int(valid.sum())
+    if int(defined.sum()) == 0:
+        out = {k: float("nan") for k in keys}
+        out["coverage"] = 0.0 if total else float("nan")
+        return out
+    cross = torch.linalg.cross(n, g, dim=1).norm(dim=1)
+    ang = torch.rad2deg(torch.atan2(cross, (n * g).sum(1)))[defined]
+    out = {
+        "mean": float(ang.mean()),
+        "median": float(_median(ang)),
+        "rmse": float(torch.sqrt((ang * ang).mean())),
+    }
+    for t in NORMAL_THRESHOLDS_DEG:
+        out[f"under{t:g}"] = float(100.0 * (ang < t).double().mean())
+    out["coverage"] = 100.0 * ang.numel() / total
+    return out

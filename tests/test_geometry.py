@@ -78,3 +78,146 @@ def test_normals_from_index_plane():
     floor = rays[..., 1] > 0.3
     up = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)
     assert torch.allclose(n[0].permute(1, 2, 0)[floor], up.expand(int(floor.sum()), 3), atol=1e-6)
+
+
+# ---- the 11×11 plane fit (the paper's baseline normals) -----------------------------------------
+
+
+def _plane_index(H, W, normal, offset, D=96, min_depth=0.5, phi_max_deg=45.0):
+    """The index map of the plane ``n·p = offset`` seen from the rig centre (inf where the ray
+    misses it), rendered through the equirect rays."""
+    rays = fs.equirect_rays(H, W, phi_max_deg)
+    t = offset / (rays @ normal)
+    depth = torch.where(t > 0, t, torch.full_like(t, math.inf))
+    return fs.depth_to_index(depth, D, min_depth)[None]
+
+
+@pytest.mark.parametrize("normal", [(0.3, 0.8, -0.5), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (-0.2, 0.1, 0.97)])
+def test_plane_fit_recovers_a_plane(normal):
+    H, W, D, md = 31, 64, 96, 0.5
+    n = torch.tensor(normal, dtype=torch.float64)
+    n = n / n.norm()
+    idx = _plane_index(H, W, n, 1.5, D, md)
+    fit = fs.geometry.normals_from_index_plane_fit(idx, D, md)
+    assert fit.shape == (1, 3, H, W) and fit.dtype == torch.float64
+    seen = idx[0] > 0  # index 0: the ray misses the plane (infinitely far)
+    defined = torch.isfinite(fit[0]).all(0)
+    # defined exactly where the pixel's own point is finite (its window has plenty of points)
+    assert torch.equal(defined, seen) and int(seen.sum()) > 100
+    # facing the rig centre: the plane's points p have n·p = 1.5 > 0, so the normal is −n, at
+    # every defined pixel: the seam columns (windows that wrap) and the top and bottom rows
+    # (windows cut off at the border) included
+    got = fit[0].permute(1, 2, 0)[defined]
+    assert torch.allclose(got, (-n).expand_as(got), atol=1e-9, rtol=0)
+    # float32 index maps give float32 normals, still tight
+    fit32 = fs.geometry.normals_from_index_plane_fit(idx.float(), D, md)
+    assert fit32.dtype == torch.float32
+    assert torch.allclose(fit32[0].permute(1, 2, 0)[defined], (-n).float().expand_as(got), atol=2e-4, rtol=0)
+
+
+def test_plane_fit_sphere_is_radial_and_curvature_sensible():
+    H, W, D, md = 41, 160, 96, 0.5
+    rays = fs.equirect_rays(H, W)
+    # a sphere of radius 3 around the rig centre: every window is symmetric in longitude, so the
+    # normal is radial up to the latitude asymmetry; the truncated border rows tilt (one-sided
+    # windows on a curved surface)
+    idx = fs.depth_to_index(torch.full((H, W), 3.0, dtype=torch.float64), D, md)[None]
+    fit = fs.geometry.normals_from_index_plane_fit(idx, D, md)[0].permute(1, 2, 0)
+    ang = torch.rad2deg(torch.acos((fit * -rays).sum(-1).clamp(-1, 1)))
+    interior = ang[5:-5]
+    assert float(interior.max()) < 0.3, float(interior.max())
+    assert torch.allclose(fit[H // 2], -rays[H // 2], atol=1e-9)  # the equator: symmetric both ways
+    assert float(ang[0].max()) < 10.0 and float(ang[0].max()) > float(interior.max())
+    # an object: a unit sphere off the centre; the plane fit approximates its radial normals,
+    # worse for the bigger window (more curvature inside it) and at the silhouette
+    c = torch.tensor([2.0, 0.3, 1.0], dtype=torch.float64)
+    b = rays @ c
+    disc = b * b - (c @ c - 1.0)
+    t = b - torch.sqrt(disc.clamp_min(0))
+    depth = torch.where((disc > 0) & (t > 0), t, torch.full_like(t, math.inf))
+    idx = fs.depth_to_index(depth, D, md)[None]
+    P = rays * depth[..., None]
+    true = torch.nn.functional.normalize(P - c, dim=-1)  # outward: the side the rig centre sees
+    med = {}
+    for window in (5, 11):
+        fit = fs.geometry.normals_from_index_plane_fit(idx, D, md, window=window)[0].permute(1, 2, 0)
+        ok = torch.isfinite(fit).all(-1)
+        on = torch.isfinite(depth)
+        assert not (ok & ~on).any() and ok.sum() >= 0.95 * on.sum()  # lone silhouette tips may lack 3 points
+        assert torch.all((fit[ok] * P[ok]).sum(-1) < 0)  # facing the centre
+        a = torch.rad2deg(torch.acos((fit[ok] * true[ok]).sum(-1).clamp(-1, 1)))
+        med[window] = float(a.median())
+    assert med[5] < med[11] < 6.0, med
+
+
+def test_plane_fit_columns_wrap():
+    # rotating the scene about the vertical axis by k columns rolls the map by k and rotates the
+    # normals by the same angle, at every column (the seam is nowhere special)
+    H, W, D, md, k = 21, 48, 32, 0.5, 7
+    g = torch.Generator().manual_seed(0)
+    base = torch.rand(1, 1, 4, 8, generator=g, dtype=torch.float64) * 20 + 5
+    smooth = torch.nn.functional.interpolate(base, size=(H, W), mode="bicubic", align_corners=False)[:, 0]
+    fit = fs.geometry.normals_from_index_plane_fit(smooth, D, md)
+    fit_r = fs.geometry.normals_from_index_plane_fit(torch.roll(smooth, k, dims=2), D, md)
+    a = 2 * math.pi * k / W  # ray(y, x + k) = R ray(y, x), lon = x·2π/W + const, ray_x = −cos lon, ray_z = sin lon
+    c, s = math.cos(a), math.sin(a)
+    R = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=torch.float64)
+    rays = fs.equirect_rays(H, W)
+    assert torch.allclose(R @ torch.roll(rays, k, dims=1)[..., None], rays[..., None], atol=1e-12)  # R ray(x-k) = ray(x)
+    want = torch.roll(torch.einsum("ij,bjhw->bihw", R, fit), k, dims=3)
+    assert torch.allclose(fit_r, want, atol=1e-9)
+
+
+def test_plane_fit_undefined_pixels_and_gradient():
+    H, W, D, md = 9, 16, 16, 0.5
+    idx = torch.full((2, H, W), 6.0, dtype=torch.float64)
+    idx[0, 2:5, 3:6] = 0.0  # a hole at infinity
+    valid = torch.ones(2, H, W, dtype=torch.bool)
+    valid[1, :, 10] = False
+    fit = fs.geometry.normals_from_index_plane_fit(idx, D, md, window=3, valid=valid)
+    undefined = ~torch.isfinite(fit).all(1)
+    assert torch.equal(undefined[0, 2:5, 3:6], torch.ones(3, 3, dtype=torch.bool))
+    assert undefined[1, :, 10].all() and not undefined[1, :, 9].any()
+    assert torch.allclose(fit.norm(dim=1)[~undefined], torch.ones(int((~undefined).sum()), dtype=torch.float64))
+    # a single row: the points of a constant-depth row lie on a circle, a plane exists; one column
+    # whose points lie on a vertical line (depth 2/cos lat), all else at infinity: no plane
+    row = fs.geometry.normals_from_index_plane_fit(torch.full((1, 1, 12), 6.0, dtype=torch.float64), D, md, window=3)
+    assert torch.isfinite(row).all()
+    lat = torch.asin(fs.equirect_rays(5, 12)[:, 4, 1])
+    line = torch.zeros(1, 5, 12, dtype=torch.float64)
+    line[0, :, 4] = fs.depth_to_index(2.0 / torch.cos(lat), D, md)
+    assert torch.isnan(fs.geometry.normals_from_index_plane_fit(line, D, md, window=3)).all()
+    line[0, 2, 5] = line[0, 2, 4]  # one point off the line: a plane again where the window sees it
+    assert torch.isfinite(fs.geometry.normals_from_index_plane_fit(line, D, md, window=3)[0, :, 1:4, 4]).all()
+    # gradients: finite everywhere (zero at undefined pixels), and right where defined
+    x = (idx + 0.3 * torch.rand(2, H, W, dtype=torch.float64)).requires_grad_(True)
+    n = fs.geometry.normals_from_index_plane_fit(x, D, md, window=3)
+    ok = torch.isfinite(n).all(1)
+    loss = torch.where(ok[:, None], n, 0.0).sum()
+    (gx,) = torch.autograd.grad(loss, x)
+    assert torch.isfinite(gx).all()
+    small = (torch.rand(1, 5, 7, dtype=torch.float64) * 4 + 4).requires_grad_(True)
+    w = torch.randn(1, 3, 5, 7, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda t: (fs.geometry.normals_from_index_plane_fit(t, D, md, window=3) * w).sum(),
+                                    (small,))
+    with pytest.raises(ValueError, match="window"):
+        fs.geometry.normals_from_index_plane_fit(idx, D, md, window=4)
+    with pytest.raises(ValueError, match=r"index: expected shape \(B, H, W\)"):
+        fs.geometry.normals_from_index_plane_fit(idx[0], D, md)
+
+
+def test_plane_fit_normal_loss():
+    H, W, D, md = 15, 40, 32, 0.5
+    n = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)  # the floor y = 1 m: its normal facing the rig is up
+    idx = _plane_index(H, W, -n, 1.0, D, md)
+    gt = n.view(1, 3, 1, 1).expand(1, 3, H, W).clone()
+    valid = idx > 0
+    loss = fs.losses.plane_fit_normal_loss(idx, gt, valid, D, md)
+    assert float(loss) < 1e-9
+    # tilt the ground truth by 0.1 rad: the loss is that angle
+    t = torch.tensor([0.0, -math.cos(0.1), math.sin(0.1)], dtype=torch.float64).view(1, 3, 1, 1).expand(1, 3, H, W)
+    assert float(fs.losses.plane_fit_normal_loss(idx, t, valid, D, md)) == pytest.approx(0.1, abs=1e-9)
+    # differentiable in the index, NaN-free although most pixels (the sky) have no plane
+    x = (idx + 0.2 * torch.rand(idx.shape, dtype=torch.float64) * valid).requires_grad_(True)
+    fs.losses.plane_fit_normal_loss(x, gt, valid, D, md).backward()
+    assert torch.isfinite(x.grad).all() and x.grad.abs().sum() > 0

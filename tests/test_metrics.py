@@ -61,3 +61,34 @@ def test_opt_auc_formula_and_combined_confidence():
         fs.metrics.opt_auc(1.5)
     c, p = torch.tensor([0.5, 0.9]), torch.tensor([0.1, 0.2])
     assert torch.allclose(fs.metrics.combined_confidence(c, p, 1.0, 1e-3), c * p ** 1e-3)
+
+
+def test_normal_errors_by_hand():
+    # five valid pixels at 0, 10, 20, 40, 90 degrees from the ground truth (+z); one pixel with an
+    # undefined (NaN) prediction, one invalid, one with NaN ground truth
+    angles = [0.0, 10.0, 20.0, 40.0, 90.0, 5.0, 5.0, 5.0]
+    n = torch.stack([torch.tensor([math.sin(math.radians(a)), 0.0, math.cos(math.radians(a))]) for a in angles], -1)
+    n = n.reshape(1, 3, 2, 4).double() * 3.0  # length does not matter
+    gt = torch.zeros_like(n)
+    gt[:, 2] = 1.0
+    n[0, :, 1, 1] = math.nan  # pixel 5: the prediction is undefined
+    valid = torch.ones(1, 2, 4, dtype=torch.bool)
+    valid[0, 1, 2] = False  # pixel 6
+    gt[0, :, 1, 3] = math.nan  # pixel 7
+    e = fs.metrics.normal_errors(n, gt, valid)
+    a = torch.tensor([0.0, 10.0, 20.0, 40.0, 90.0], dtype=torch.float64)
+    assert e["mean"] == pytest.approx(32.0)
+    assert e["median"] == pytest.approx(20.0)
+    assert e["rmse"] == pytest.approx(float(torch.sqrt((a * a).mean())))
+    assert e["under11.25"] == pytest.approx(40.0) and e["under22.5"] == pytest.approx(60.0)
+    assert e["under30"] == pytest.approx(60.0)
+    assert e["coverage"] == pytest.approx(100 * 5 / 6)  # 6 valid pixels with ground truth, 5 defined
+    # even count: the median is the mean of the middle two
+    valid[0, 1, 0] = False  # drop the 90 degree pixel
+    assert fs.metrics.normal_errors(n, gt, valid)["median"] == pytest.approx(15.0)
+    # opposite normals are 180 degrees off (atan2 keeps the full range)
+    assert fs.metrics.normal_errors(-gt[:, :, :1, :1], gt[:, :, :1, :1])["mean"] == pytest.approx(180.0)
+    with pytest.raises(ValueError, match="gt_normals"):
+        fs.metrics.normal_errors(n, gt[:, :, :1])
+    nothing = fs.metrics.normal_errors(n, gt, torch.zeros(1, 2, 4, dtype=torch.bool))
+    assert math.isnan(nothing["mean"]) and math.isnan(nothing["coverage"])
