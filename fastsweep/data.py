@@ -165,6 +165,68 @@ class SyntheticScenes:
                 "valid": valid, "gt_normals": normals, "names": [f"synthetic-{s}" for s in seeds]}
 
 
+# Scene seeds: training scene n of a run with seed s is ``s·2^32 + n``; held-out scenes are
+# ``2^62 + j`` whatever the run's seed, so every run (and ``eval --synthetic``) validates on the
+# same scenes and no training run can draw one of them (s < 2^29, n < 2^32).
+VALIDATION_SEED_BASE = 1 << 62
+
+
+def validation_seeds(n: int, start: int = 0) -> list:
+    """Seeds of the held-out synthetic scenes ``start .. start+n−1`` (disjoint from training)."""
+    return [VALIDATION_SEED_BASE + start + j for j in range(int(n))]
+
+
+def training_seeds(seed: int, step: int, rank: int = 0, world: int = 1, per_rank: int = 1,
+                   pool: int | None = None) -> list:
+    """Scene seeds of one rank's share of a training step.
+
+    Global scene number ``n = (step·world + rank)·per_rank + i``, so a run over W ranks with
+    ``per_rank = B/W`` sees the same scenes as one process with batch B, and a resumed run the
+    same scenes as an uninterrupted one. ``pool``: cycle through that many scenes (``n mod
+    pool``; ``pool=1`` repeats one scene, to overfit).
+    """
+    if not 0 <= int(seed) < (1 << 29):
+        raise ValueError(f"seed: expected 0 <= seed < 2**29, got {seed}")
+    first = (int(step) * int(world) + int(rank)) * int(per_rank)
+    nums = [first + i for i in range(int(per_rank))]
+    if pool is not None:
+        nums = [n % int(pool) for n in nums]
+    return [(int(seed) << 32) + n for n in nums]
+
+
+def scale_rig(rig: Rig, scale: float) -> Rig:
+    """The same lenses and poses with images resized by ``scale`` (to train or run small).
+
+    A full-resolution pixel ``u`` lands on ``(u + 0.5)·s − 0.5`` (pixel centres, as
+    ``cv2.resize`` maps them); OCam: centre likewise, ρ polynomial ``inv_poly·s``, direct
+    polynomial ``p_i·s^(1−i)``; Kannala–Brandt: ``fx, fy·s``, centre likewise. Image sizes
+    round to the nearest pixel.
+    """
+    from .cameras import KannalaBrandtModel, OCamModel
+
+    s = float(scale)
+    if not s > 0:
+        raise ValueError(f"scale: expected a positive factor, got {scale}")
+    if s == 1.0:
+        return rig
+    cams = []
+    for cam in rig.cameras:
+        h, w = cam.image_size
+        size = (int(round(h * s)), int(round(w * s)))
+        if isinstance(cam, OCamModel):
+            poly = [p * s ** (1 - i) for i, p in enumerate(cam.poly.tolist())]
+            cams.append(OCamModel(inv_poly=[a * s for a in cam.inv_poly.tolist()], poly=poly,
+                                  center=[(c + 0.5) * s - 0.5 for c in cam.center], affine=list(cam.affine),
+                                  image_size=size, max_fov=cam.max_fov))
+        elif isinstance(cam, KannalaBrandtModel):
+            cams.append(KannalaBrandtModel(fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5,
+                                           cy=(cam.cy + 0.5) * s - 0.5, k=list(cam.k), alpha=cam.alpha,
+                                           image_size=size, max_fov=cam.max_fov))
+        else:
+            raise TypeError(f"rig: cannot scale a {type(cam).__name__} camera")
+    return Rig(cams, rig.poses.clone(), min_depth=rig.min_depth)
+
+
 _SCENES_CACHE: "weakref.WeakKeyDictionary[Rig, dict]" = weakref.WeakKeyDictionary()
 
 

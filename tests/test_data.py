@@ -335,3 +335,33 @@ def test_real_captures_load_without_gt():
         assert 0.25 < float(s["masks"].float().mean()) < 0.35
         assert float(s["images"][:, :, ~s["masks"][0]].mean()) > 0.05  # real pixels inside the FoV
         assert s["gt_index"] is None and s["name"].endswith(f"{frames:05d}")
+
+
+def test_seeds_disjoint_and_rank_split():
+    # ranks of a step cover exactly the scenes of one process with the whole batch
+    one = fs.data.training_seeds(3, step=5, rank=0, world=1, per_rank=4)
+    two = fs.data.training_seeds(3, 5, 0, 2, 2) + fs.data.training_seeds(3, 5, 1, 2, 2)
+    assert one == two and len(set(one)) == 4
+    assert fs.data.training_seeds(3, 6, 0, 1, 4)[0] == one[-1] + 1
+    assert fs.data.training_seeds(0, 9, per_rank=2, pool=1) == [0, 0]
+    val = fs.data.validation_seeds(5)
+    assert val == fs.data.validation_seeds(5)
+    largest_train = fs.data.training_seeds((1 << 29) - 1, step=10 ** 8, per_rank=8)[-1]
+    assert largest_train < min(val)
+    with pytest.raises(ValueError, match="seed"):
+        fs.data.training_seeds(1 << 29, 0)
+
+
+def test_scale_rig_matches_the_default_rig_at_that_scale():
+    big, small = synthetic.default_rig(1.0), synthetic.default_rig(0.5)
+    scaled = fs.data.scale_rig(big, 0.5)
+    pts = torch.randn(200, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    for a, b in zip(scaled.cameras, small.cameras):
+        assert a.image_size == b.image_size
+        torch.testing.assert_close(a.project(pts), b.project(pts), rtol=0, atol=1e-9, equal_nan=True)
+    kb = fs.data.scale_rig(kannala_brandt_rig(), 0.25)
+    cam, ref = kb.cameras[0], kannala_brandt_rig().cameras[0]
+    uv, uv_ref = cam.project(pts), ref.project(pts)
+    # pixel centres: u_small = (u + 0.5)·s − 0.5
+    torch.testing.assert_close(uv, (uv_ref + 0.5) * 0.25 - 0.5, rtol=0, atol=1e-9, equal_nan=True)
+    assert fs.data.scale_rig(big, 1.0) is big
