@@ -459,6 +459,10 @@ def plot_curves(path: str, series: dict, title: str, xlabel: str = "step", log_y
 
 
 def _plots(out: str, rows: list):
+    try:
+        import cv2  # noqa: F401
+    except ImportError:  # plots are a convenience: a machine without OpenCV still trains
+        return
     train = [r for r in rows if r.get("kind") == "train"]
     val = [r for r in rows if r.get("kind") == "val"]
     if train:
@@ -593,17 +597,44 @@ def _train(cfg: TrainConfig, ckpt, resume, dist: _Dist) -> dict:
         torch.cuda.reset_peak_memory_stats(device)
     bar = _Progress(cfg.steps, step, cfg.progress and main_rank)
     t_start = time.time()
-    window = {"t": time.time(), "scenes": 0, "data_s": 0.0, "sum": {}, "n": 0}
+
+    def new_window():
+        return {"t": time.time(), "scenes": 0, "data_s": 0.0, "sum": {}, "n": 0}
+
+    def flush(window):
+        # the only device sync of the loop: the window's loss sums, once per log line
+        sums = {k: float(v) for k, v in window["sum"].items()}
+        dt = max(time.time() - window["t"], 1e-9)
+        row = {"kind": "train", "step": step, **{k: v / window["n"] for k, v in sums.items()},
+               "scenes_per_s": window["scenes"] / dt,
+               # host time spent rendering/loading: the share of the step when the host is the limit
+               "data_cpu_share": window["data_s"] / dt, "lr": optimizer.param_groups[0]["lr"],
+               "time_s": time.time() - t_start}
+        if main_rank:
+            if not math.isfinite(row["loss"]):
+                raise FloatingPointError(f"loss is {row['loss']} at step {step}")
+            write(row)
+        bar.update(window["n"], {"loss": f"{row['loss']:.4f}", "scenes/s": f"{row['scenes_per_s']:.2f}"})
+        return row
+
+    def over_budget() -> bool:
+        if cfg.time_budget_s is None:
+            return False
+        over = time.time() - t_start >= cfg.time_budget_s
+        if dist.active:  # every rank stops at the same step, or the others would hang
+            flag = torch.tensor(float(over), device=device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            over = bool(flag.item())
+        return over
+
     if main_rank and step == 0 and cfg.steps > 0 and cfg.val_every > 0:
         run_validation(0)
+    window = new_window()
     ckpt_path, ckpt_step = None, None
-    while step < cfg.steps:
-        if cfg.time_budget_s is not None and time.time() - t_start >= cfg.time_budget_s:
-            break
+    # multi-rank runs agree on the budget at log steps only (a collective per step costs a sync)
+    while step < cfg.steps and not ((not dist.active or step % cfg.log_every == 0) and over_budget()):
         t0 = time.time()
         batch = source.batch(step, per_rank)
-        if device.type == "cuda":
-            torch.cuda.synchronize(device)
         window["data_s"] += time.time() - t0
         parts = train_step(model, optimizer, batch, cfg, dist)
         step += 1
@@ -612,34 +643,17 @@ def _train(cfg: TrainConfig, ckpt, resume, dist: _Dist) -> dict:
         for k, v in parts.items():
             window["sum"][k] = window["sum"].get(k, 0.0) + v.detach()
         if step % cfg.log_every == 0 or step == cfg.steps:
-            sums = {k: float(v) for k, v in window["sum"].items()}  # syncs the device once per log
-            dt = time.time() - window["t"]
-            last_train = {"kind": "train", "step": step, **{k: v / window["n"] for k, v in sums.items()},
-                          "scenes_per_s": window["scenes"] / max(dt, 1e-9),
-                          "data_share": window["data_s"] / max(dt, 1e-9), "lr": optimizer.param_groups[0]["lr"],
-                          "time_s": time.time() - t_start}
-            if main_rank:
-                if not math.isfinite(last_train["loss"]):
-                    raise FloatingPointError(f"loss is {last_train['loss']} at step {step}")
-                write(last_train)
-            bar.update(window["n"], {"loss": f"{last_train['loss']:.4f}",
-                                     "scenes/s": f"{last_train['scenes_per_s']:.2f}"})
-            window = {"t": time.time(), "scenes": 0, "data_s": 0.0, "sum": {}, "n": 0}
+            last_train = flush(window)
+            window = new_window()
+        t_side = time.time()
         if main_rank and cfg.val_every > 0 and step % cfg.val_every == 0:
             run_validation(step)
         if main_rank and cfg.ckpt_every > 0 and step % cfg.ckpt_every == 0:
             ckpt_path, ckpt_step = save(step), step
             _plots(cfg.out, history)
+        window["t"] += time.time() - t_side  # throughput counts training steps, not validation
     if window["n"]:  # stopped by the time budget inside a logging window
-        sums = {k: float(v) for k, v in window["sum"].items()}
-        dt = time.time() - window["t"]
-        last_train = {"kind": "train", "step": step, **{k: v / window["n"] for k, v in sums.items()},
-                      "scenes_per_s": window["scenes"] / max(dt, 1e-9),
-                      "data_share": window["data_s"] / max(dt, 1e-9), "lr": optimizer.param_groups[0]["lr"],
-                      "time_s": time.time() - t_start}
-        if main_rank:
-            write(last_train)
-        bar.update(window["n"], {"loss": f"{last_train['loss']:.4f}"})
+        last_train = flush(window)
     bar.close()
 
     result = {"step": step, "out": cfg.out, "checkpoint": None, "model": None, "last_train": last_train,

@@ -3,6 +3,7 @@ checkpoints rebuild the network, the CLI, and two-process DDP (gloo) equals one 
 combined batch."""
 
 import json
+import math
 import os
 import socket
 
@@ -10,6 +11,7 @@ import pytest
 import torch
 import torch.multiprocessing as mp
 
+import fastsweep
 import fastsweep.data as fsdata
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model
@@ -117,6 +119,19 @@ def test_cli_trains_on_an_omnimvs_dataset(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["--help"])
     assert e.value.code == 0
+
+
+def test_trains_for_a_user_rig_in_bf16(tmp_path):
+    from conftest import sample_config
+
+    config = sample_config("sunny_single")
+    r = train(TrainConfig(out=str(tmp_path), rig=str(config), steps=2, batch_size=1, amp="bf16", loss="ent",
+                          val_scenes=1, ckpt_every=0, log_every=1, **TINY))
+    assert r["step"] == 2 and all(math.isfinite(v) for _, v in losses_of(r))
+    net, ckpt = load_model(r["model"])
+    expect = fsdata.scale_rig(fastsweep.Rig.from_omnimvs_config(config), 0.05)
+    assert net.rig.to_dict() == expect.to_dict() and net.min_depth == 1.65
+    assert net.rig.cameras[0].image_size == (38, 40) and ckpt["extra"]["train_config"]["amp"] == "bf16"
 
 
 # ---- DDP on gloo: two processes, one scene each, against one process on both scenes --------------
