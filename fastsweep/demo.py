@@ -12,6 +12,10 @@ library's own ops, on the embedded synthetic scene or on an OmniMVS-format captu
 5. :func:`fastsweep.resample` of the camera-averaged colour volume at the predicted index: a
    depth-aware stitched panorama;
 6. the paper's measures against ground truth (synthetic scene only) and PNGs to look at.
+
+``--model CKPT`` runs a trained network (:mod:`fastsweep.predict`) instead of steps 1–5, with the
+same pictures (plus its normals: the head's, or the 11×11 plane fit of its index map) and the
+same measures; the panorama is then stitched by :func:`stitch_panorama`.
 """
 
 from __future__ import annotations
@@ -30,7 +34,8 @@ from .cameras import Rig, load_omnimvs_images
 from .geometry import inverse_depths, sweep_grid
 from .ops import resample, softargmax_confidence, sweep
 
-__all__ = ["features_at_stride", "matching_response", "run_pipeline", "main"]
+__all__ = ["features_at_stride", "matching_response", "classical_stride", "run_pipeline", "stitch_panorama",
+           "stack_panels", "main"]
 
 
 class Progress:
@@ -115,14 +120,26 @@ def matching_response(S: torch.Tensor, K: int, window: int = 3, sigma2: float = 
     return V, mean, seen
 
 
+def classical_stride(image_height: int) -> int:
+    """The feature stride the classical sweep uses on images of this height: a power of two
+    that brings the features to about 192 rows (as the demo's synthetic frames, 384 rows at
+    stride 2)."""
+    return 1 << max(0, int(round(math.log2(max(image_height / 192, 1)))))
+
+
 def run_pipeline(rig: Rig, images: torch.Tensor, masks: torch.Tensor, H: int, W: int, D: int,
-                 stride: int = 2, device="cpu", quiet: bool = False, progress: Progress | None = None):
-    """The classical plane sweep on one frame; returns a dict of ``(H, W)`` maps and volumes."""
+                 stride: int = 2, device="cpu", quiet: bool = False, progress: Progress | None = None,
+                 min_depth: float | None = None, phi_max_deg: float = 45.0):
+    """The classical plane sweep on one frame; returns a dict of ``(H, W)`` maps and volumes.
+
+    ``images (K, h, w, 3)`` in [0, 1], ``masks (K, h, w)`` bool, True = inside the FoV;
+    ``min_depth`` defaults to ``rig.min_depth``.
+    """
     progress = progress or Progress(5, quiet)
     feats = features_at_stride(torch.cat([images, masks[..., None].to(images.dtype)], -1), stride)
     feats = feats.to(device)[None]  # (1, K, C+1, h, w)
-    q = inverse_depths(D, rig.min_depth)
-    grid = sweep_grid(rig, q, H, W, stride=stride, device=device)
+    q = inverse_depths(D, rig.min_depth if min_depth is None else min_depth)
+    grid = sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi_max_deg, device=device)
     progress.step("features and sweep grid")
     S = sweep(feats, grid)
     progress.step("sweep")
@@ -133,6 +150,34 @@ def run_pipeline(rig: Rig, images: torch.Tensor, masks: torch.Tensor, H: int, W:
     pano = resample([mean], out.index, wrap_x=True)
     progress.step("resample (stitched panorama)")
     return {"out": out, "panorama": pano[0], "V": V, "seen": seen}
+
+
+def stitch_panorama(rig: Rig, images: torch.Tensor, masks: torch.Tensor, index: torch.Tensor, num_indices: int,
+                    min_depth: float | None = None, phi_max_deg: float = 45.0) -> torch.Tensor:
+    """Colour of every output pixel at its predicted depth: ``(3, H, W)`` in [0, 1].
+
+    The point at each pixel's inverse depth (``index (H, W)``; index 0 = the sphere at infinity:
+    the direction alone) is projected into every camera with :func:`fastsweep.sweep` on a
+    one-sphere grid ``(K, 1, H, W, 2)``, and the colours of the cameras that see it are averaged
+    (no occlusion test: a camera whose view of the point is blocked still votes). ``images (K,
+    h, w, 3)`` in [0, 1], ``masks (K, h, w)`` bool, True = inside the FoV.
+    """
+    from .geometry import equirect_rays, index_to_inverse_depth
+
+    H, W = index.shape
+    device = index.device
+    q = index_to_inverse_depth(index.detach().double(), num_indices,
+                               rig.min_depth if min_depth is None else min_depth).clamp_min(0)
+    rays = equirect_rays(H, W, phi_max_deg, device=device)
+    grid = []
+    for k, cam in enumerate(rig.cameras):
+        R, t = rig.rotations[k].to(device), rig.translations[k].to(device)
+        grid.append(cam.project((rays - q[..., None] * t) @ R))  # R_kᵀ(r − q·t_k) ∝ R_kᵀ(r/q − t_k)
+    grid = torch.stack(grid)[:, None].float()  # (K, 1, H, W, 2)
+    feats = torch.cat([images, masks[..., None].to(images.dtype)], -1).permute(0, 3, 1, 2)[None].float()
+    S = sweep(feats.to(device), grid).reshape(len(rig), 4, H, W)
+    w = (S[:, 3:] > 0.999).float()
+    return ((S[:, :3] * w).sum(0) / w.sum(0).clamp_min(1)).clamp(0, 1)
 
 
 def evaluate(out, gt: dict, D: int) -> tuple[dict, dict]:
@@ -230,16 +275,92 @@ def write_pictures(out_dir: str, images: torch.Tensor, res: dict, D: int, gt: di
         panels["error.png"] = _with_bar(err, "error (% of range)", 0, 5, cv2.COLORMAP_INFERNO)
     panels["confidence.png"] = _with_bar(conf, "confidence c_hat", lo_c, hi_c, cv2.COLORMAP_VIRIDIS)
     panels["entropy.png"] = _with_bar(ent, "entropy h_hat", 0, math.log(D), cv2.COLORMAP_VIRIDIS)
+    if res.get("normals") is not None:
+        n = res["normals"].permute(1, 2, 0).cpu().numpy()
+        panels["normals.png"] = _rgb_panel(np.nan_to_num(0.5 - 0.5 * n, nan=1.0),
+                                           f"normals ({res.get('normals_source', 'predicted')})")
     if gt is not None:
         panels["gt_normals.png"] = _rgb_panel(0.5 - 0.5 * gt["normals"].permute(1, 2, 0).numpy(),
                                               "ground truth normals")
     for name, p in panels.items():
         save(name, p)
-    panels = list(panels.values())
+    save("overview.png", stack_panels(list(panels.values())))
+    return written
+
+
+def stack_panels(panels: list) -> np.ndarray:
+    """Panels (BGR uint8 images of any widths) one above the other on white, left-aligned."""
     width = max(p.shape[1] for p in panels)
     stack = [np.pad(p, ((0, 4), (0, width - p.shape[1]), (0, 0)), constant_values=255) for p in panels]
-    save("overview.png", np.concatenate(stack, 0))
-    return written
+    return np.concatenate(stack, 0)
+
+
+def _print_measures(res: dict, gt: dict | None, D: int) -> None:
+    if gt is not None:
+        errs, aucs = evaluate(res["out"], gt, D)
+        print("\nindex error (% of the index range, valid pixels)")
+        print("  MAE {mae:.2f}   RMS {rms:.2f}   >1 {over1:.1f}%   >3 {over3:.1f}%   >5 {over5:.1f}%".format(**errs))
+        print("\nAUC of each confidence map (lower is better; tau = 1)")
+        for k, v in aucs.items():
+            print(f"  {k:<18s} {v:7.3f}")
+        if res.get("normals") is not None:
+            e = metrics.normal_errors(res["normals"][None].cpu(), gt["normals"][None], gt["valid"][None])
+            print(f"\nnormal angle error ({res.get('normals_source', 'predicted')}): mean {e['mean']:.1f} deg, "
+                  f"median {e['median']:.1f} deg, {e['under11.25']:.1f}% within 11.25 deg")
+    else:
+        c = res["out"].confidence
+        print(f"\nconfidence: mean {float(c.mean()):.3f}, min {float(c.min()):.3f}, max {float(c.max()):.3f}")
+
+
+def _main_model(args) -> int:
+    """``--model``: the trained network instead of the classical sweep (same pictures and measures)."""
+    from types import SimpleNamespace
+
+    from . import synthetic
+    from .checkpoint import load_model
+    from .data import fov_mask, scale_rig
+    from .models import resolve_checkpoint
+    from .predict import bind_network, capture_scale, predict_frame, resize_frame
+
+    t0 = time.time()
+    device = torch.device(args.device)
+    path = resolve_checkpoint(args.model)
+    net, _ = load_model(path, map_location=device)
+    H, W = net.size
+    D = net.num_indices
+    gt = None
+    if args.data:
+        cfg = os.path.join(args.data, "config.yaml") if os.path.isdir(args.data) else args.data
+        capture = Rig.from_omnimvs_config(cfg)
+        imgs = load_omnimvs_images(capture, args.frame)
+        images = torch.stack([torch.from_numpy(im).float() / 255 for im in imgs]).permute(0, 3, 1, 2)
+        invalid = ~torch.stack([fov_mask(c) for c in capture.cameras])
+        scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, capture)
+        rig = scale_rig(capture, scale)
+        sample = resize_frame({"images": images.masked_fill(invalid[:, None], 0.0), "masks": invalid}, rig, scale)
+        net = bind_network(net, rig, min_depth=capture.min_depth if capture.min_depth is not None else net.min_depth)
+        source = f"{cfg} (no ground truth; images x{scale:.3g})"
+    else:
+        scene = synthetic.random_scene(args.seed)
+        rig = net.rig  # the images the network was trained on: its own rig
+        ims, valid = synthetic.render(scene, rig)
+        sample = {"images": ims.permute(0, 3, 1, 2), "masks": ~valid}
+        gt = synthetic.ground_truth(scene, H, W, D, net.min_depth, net.phi_max_deg)
+        source = f"synthetic scene seed {args.seed} ({len(rig)} x {ims.shape[1]}x{ims.shape[2]} fisheye: the model's rig)"
+    net = net.to(device).eval()
+    pred = predict_frame(net, sample["images"], sample["masks"])
+    images = sample["images"].permute(0, 2, 3, 1)
+    pano = stitch_panorama(rig, images.to(device), ~sample["masks"].to(device), pred["index"], D, net.min_depth,
+                           net.phi_max_deg)
+    out = SimpleNamespace(**{k: pred[k][None] for k in ("index", "confidence", "entropy", "prob_at_index")})
+    res = {"out": out, "panorama": pano, "normals": pred["normals"],
+           "normals_source": "normal head" if pred["normals_source"] == "head" else "11x11 plane fit"}
+    files = write_pictures(args.out, images, res, D, gt)
+    print(f"fastsweep demo: network {path} (C={net.base_channels}) on {source}; output {W}x{H}, D={D}, "
+          f"device {args.device}, {time.time() - t0:.1f}s")
+    _print_measures(res, gt, D)
+    print(f"\nwrote {len(files)} PNGs to {args.out}/ (overview.png has them all)")
+    return 0
 
 
 def main(argv=None) -> int:
@@ -254,8 +375,16 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--out", default="demo_out", help="folder for the PNGs")
+    ap.add_argument("--model", nargs="?", const="omnimvs_c4_synthetic", default=None, metavar="CKPT",
+                    help="run a trained network instead of the classical sweep: a checkpoint of fastsweep train or "
+                         "a shipped model's name (bare --model: omnimvs_c4_synthetic). Its output size and D replace "
+                         "--size/--num-indices; synthetic scenes are rendered for its rig (--scale is unused)")
+    ap.add_argument("--image-scale", type=float, default=None,
+                    help="--model with --data: resize the capture's images (default: to the model rig's image height)")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.model:
+        return _main_model(args)
     try:
         W, H = (int(v) for v in args.size.lower().split("x"))
     except ValueError:
@@ -291,15 +420,6 @@ def main(argv=None) -> int:
     files = write_pictures(args.out, images, res, D, gt)
     print(f"fastsweep demo: {source}; output {W}x{H}, D={D}, stride {stride}, device {args.device}, "
           f"{time.time() - t0:.1f}s")
-    if gt is not None:
-        errs, aucs = evaluate(res["out"], gt, D)
-        print("\nindex error (% of the index range, valid pixels)")
-        print("  MAE {mae:.2f}   RMS {rms:.2f}   >1 {over1:.1f}%   >3 {over3:.1f}%   >5 {over5:.1f}%".format(**errs))
-        print("\nAUC of each confidence map (lower is better; tau = 1)")
-        for k, v in aucs.items():
-            print(f"  {k:<18s} {v:7.3f}")
-    else:
-        c = res["out"].confidence
-        print(f"\nconfidence: mean {float(c.mean()):.3f}, min {float(c.min()):.3f}, max {float(c.max()):.3f}")
+    _print_measures(res, gt, D)
     print(f"\nwrote {len(files)} PNGs to {args.out}/ (overview.png has them all)")
     return 0

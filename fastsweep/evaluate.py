@@ -1,0 +1,440 @@
+"""``fastsweep eval``: the paper's measures of a trained network on a test set, beside the
+classical sweep of the demo on the same frames.
+
+Measures (SPEC §3, paper §IV), per frame over its valid pixels, then averaged over frames as
+both of the paper's tables are:
+
+* Table II, index errors ``ε = 100/D·|d̂ − d*|``: ``mae``, ``rms``, and ``over1`` / ``over3`` /
+  ``over5``, the share (%) of pixels with ε > 1, 3, 5 (the OmniMVS measures);
+* Table I, the AUC of each confidence map (τ = 1; pixels ranked by decreasing confidence;
+  lower is better): ``auc_gamma_1e-6`` (γ₁,₁₀⁻⁶ = ĉ·p̂^1e−6), ``auc_gamma_1e-3``, ``auc_c`` (ĉ),
+  ``auc_p`` (p̂), ``auc_h`` (ĥ, ranked by −ĥ: low entropy = confident), ``opt_auc`` (a perfect
+  ranking), ``auc_random`` (100·ε, a random ranking), ``outlier_ratio`` (ε in %);
+* normal angle errors in degrees (when the frames have ground-truth normals; the paper shows
+  normals only as pictures, these are the measures of the surface-normal literature):
+  ``head_normal_*`` for the network's normal head, ``plane_fit_normal_*`` for the 11×11 plane
+  fit of the predicted index map (the paper's baseline, and the only normals of a network
+  without a head or of the classical sweep): ``mean``, ``median``, ``rmse``, ``under11.25``,
+  ``under22.5``, ``under30`` (% of pixels), ``coverage`` (% of valid pixels where the normal is
+  defined).
+
+One loop, :func:`evaluate`, serves every method: it takes a ``predict_fn(batch)`` returning
+``(B, H, W)`` maps ``index``, ``confidence``, ``entropy``, ``prob_at_index`` (and ``normals``
+``(B, 3, H, W)`` or None). :func:`evaluate_network` and :func:`evaluate_classical` wrap it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Callable, Iterable, NamedTuple, Optional
+
+import torch
+
+from . import metrics
+from .geometry import normals_from_index_plane_fit
+
+__all__ = ["Prediction", "frame_measures", "evaluate", "evaluate_network", "evaluate_classical",
+           "classical_predictor", "network_predictor", "format_table", "main", "INDEX_KEYS", "AUC_KEYS",
+           "NORMAL_KEYS"]
+
+INDEX_KEYS = ("mae", "rms", "over1", "over3", "over5")
+AUC_KEYS = ("auc_gamma_1e-6", "auc_gamma_1e-3", "auc_c", "auc_p", "auc_h", "opt_auc", "auc_random", "outlier_ratio")
+NORMAL_KEYS = ("mean", "median", "rmse", "under11.25", "under22.5", "under30", "coverage")
+
+
+class Prediction(NamedTuple):
+    """What a ``predict_fn`` returns: ``(B, H, W)`` maps and optional ``(B, 3, H, W)`` normals."""
+
+    index: torch.Tensor
+    confidence: torch.Tensor
+    entropy: torch.Tensor
+    prob_at_index: torch.Tensor
+    normals: Optional[torch.Tensor] = None
+
+
+def frame_measures(index, confidence, entropy, prob_at_index, gt_index, valid, num_indices: int, *,
+                   normals=None, gt_normals=None, min_depth: Optional[float] = None, phi_max_deg: float = 45.0,
+                   plane_fit_window: int = 11, tau: float = 1.0) -> dict:
+    """The measures of one frame: maps ``(H, W)``, ``normals``/``gt_normals`` ``(3, H, W)``.
+
+    ``plane_fit_normal_*`` need ``min_depth`` (the index's hypotheses) and ``gt_normals``;
+    ``head_normal_*`` need ``normals`` and ``gt_normals``. Returns a flat dict of floats.
+    """
+    index, gt_index = index.float(), gt_index.float()
+    valid = valid.to(torch.bool) & torch.isfinite(gt_index)
+    row = metrics.index_errors(index, gt_index, valid, num_indices)
+    err = metrics.percent_error(index, gt_index, num_indices)
+    conf, prob = confidence.float(), prob_at_index.float()
+    maps = {
+        "auc_gamma_1e-6": metrics.combined_confidence(conf, prob, 1.0, 1e-6),
+        "auc_gamma_1e-3": metrics.combined_confidence(conf, prob, 1.0, 1e-3),
+        "auc_c": conf,
+        "auc_p": prob,
+        "auc_h": -entropy.float(),
+    }
+    for k, m in maps.items():
+        row[k] = metrics.auc(m, err, valid, tau=tau)
+    if int(valid.sum()):
+        eps = metrics.outlier_ratio(err, valid, tau=tau)
+        row["opt_auc"], row["auc_random"], row["outlier_ratio"] = metrics.opt_auc(eps), 100.0 * eps, 100.0 * eps
+    else:
+        row["opt_auc"] = row["auc_random"] = row["outlier_ratio"] = float("nan")
+    if gt_normals is not None:
+        if normals is not None:
+            e = metrics.normal_errors(normals[None].float(), gt_normals[None].float(), valid[None])
+            row.update({f"head_normal_{k}": v for k, v in e.items()})
+        if min_depth is not None:
+            n = normals_from_index_plane_fit(index[None], num_indices, min_depth, phi_max_deg=phi_max_deg,
+                                             window=plane_fit_window)
+            e = metrics.normal_errors(n, gt_normals[None].float(), valid[None])
+            row.update({f"plane_fit_normal_{k}": v for k, v in e.items()})
+    return row
+
+
+def _mean_over_frames(rows: list) -> dict:
+    keys = [k for k in rows[0] if k != "name"] if rows else []
+    out = {}
+    for k in keys:
+        vals = [r[k] for r in rows if k in r and math.isfinite(r[k])]
+        out[k] = float(sum(vals) / len(vals)) if vals else float("nan")
+    return out
+
+
+def _sync(t: torch.Tensor):
+    if t.device.type == "cuda":
+        torch.cuda.synchronize(t.device)
+
+
+def evaluate(predict_fn: Callable[[dict], Prediction], batches: Iterable[dict], num_indices: int, *,
+             min_depth: Optional[float] = None, phi_max_deg: float = 45.0, plane_fit_window: int = 11,
+             tau: float = 1.0, progress: Optional[Callable[[int], None]] = None) -> dict:
+    """The evaluation loop: every method goes through it.
+
+    Args:
+        predict_fn: ``batch -> Prediction`` (or anything with those attributes, e.g. an
+            ``OmniMVSOutput``): ``(B, H, W)`` maps, ``normals (B, 3, H, W)`` or None.
+        batches: batch dicts (:mod:`fastsweep.data`) with ``gt_index (B, H, W)``, ``valid (B, H,
+            W)`` and, optionally, ``gt_normals (B, 3, H, W)``.
+        num_indices: D of the index maps.
+        min_depth, phi_max_deg: the index's geometry, for the plane-fit normals (None: no
+            plane fit).
+        progress: called with the number of frames done after each batch.
+
+    Returns:
+        ``{"measures": {key: mean over frames}, "frames": [{"name", key: value}],
+        "num_frames": int, "seconds_per_frame": float}``: the predictor's time alone (not the
+        measures'), the first batch left out as a warm-up when there are more. A frame whose
+        value of a key is NaN (no valid pixel) is left out of that key's mean.
+    """
+    rows, seconds, timed = [], 0.0, 0
+    for i, batch in enumerate(batches):
+        if batch.get("gt_index") is None or batch.get("valid") is None:
+            raise ValueError("batches: evaluation needs ground truth (gt_index and valid); "
+                             f"frames {batch.get('names')} have none")
+        t0 = time.perf_counter()
+        pred = predict_fn(batch)
+        _sync(pred.index)
+        if i == 0:
+            first = (time.perf_counter() - t0, pred.index.shape[0])
+        else:
+            seconds += time.perf_counter() - t0
+            timed += pred.index.shape[0]
+        gt, valid, gtn = batch["gt_index"], batch["valid"], batch.get("gt_normals")
+        normals = getattr(pred, "normals", None)
+        names = batch.get("names") or [f"frame-{len(rows) + b}" for b in range(pred.index.shape[0])]
+        for b in range(pred.index.shape[0]):
+            dev = pred.index.device
+            row = frame_measures(pred.index[b], pred.confidence[b], pred.entropy[b], pred.prob_at_index[b],
+                                 gt[b].to(dev), valid[b].to(dev), num_indices,
+                                 normals=None if normals is None else normals[b],
+                                 gt_normals=None if gtn is None else gtn[b].to(dev), min_depth=min_depth,
+                                 phi_max_deg=phi_max_deg, plane_fit_window=plane_fit_window, tau=tau)
+            rows.append({"name": str(names[b]), **row})
+        if progress is not None:
+            progress(len(rows))
+    if not rows:
+        raise ValueError("batches: no frames to evaluate")
+    if not timed:
+        seconds, timed = first
+    return {"measures": _mean_over_frames(rows), "frames": rows, "num_frames": len(rows),
+            "seconds_per_frame": seconds / timed}
+
+
+# ---- the two methods ------------------------------------------------------------------------------
+
+
+def _autocast(device: torch.device, amp: str):
+    if amp not in ("none", "bf16", "fp16"):
+        raise ValueError(f"amp: expected 'none', 'bf16' or 'fp16', got {amp!r}")
+    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
+    return torch.autocast(device.type, dtype=dtype, enabled=amp != "none")
+
+
+def network_predictor(net, normals: Optional[bool] = None, amp: str = "none") -> Callable[[dict], Prediction]:
+    """``batch -> Prediction`` of an ``OmniMVSNet`` (in eval mode, without gradients, on the
+    network's device). ``normals``: None runs the head when the network has one."""
+    from .checkpoint import unwrap
+
+    model = unwrap(net)
+    want = bool(getattr(model, "normals", False)) if normals is None else bool(normals)
+    device = next(model.parameters()).device
+
+    @torch.no_grad()
+    def predict(batch: dict) -> Prediction:
+        images = batch["images"].to(device)
+        masks = batch.get("masks")
+        with _autocast(device, amp):
+            out = model(images, None if masks is None else masks.to(device), normals=want)
+        return Prediction(out.index.float(), out.confidence.float(), out.entropy.float(),
+                          out.prob_at_index.float(), None if out.normals is None else out.normals.float())
+
+    return predict
+
+
+def evaluate_network(net, batches: Iterable[dict], *, amp: str = "none", normals: Optional[bool] = None,
+                     plane_fit: bool = True, tau: float = 1.0, progress=None) -> dict:
+    """:func:`evaluate` of an ``OmniMVSNet`` (or its DDP / compiled wrapper) on ``batches``.
+
+    The network runs in eval mode under ``torch.no_grad`` (its mode is restored afterwards) on
+    its own device; batches may live anywhere. ``num_indices``, ``min_depth`` and
+    ``phi_max_deg`` come from the network. ``plane_fit=False`` skips the plane-fit normals
+    (their eigen-solves cost more than the rest of the measures).
+    """
+    from .checkpoint import unwrap
+
+    model = unwrap(net)
+    was_training = model.training
+    model.eval()
+    try:
+        return evaluate(network_predictor(model, normals, amp), batches, model.num_indices,
+                        min_depth=model.min_depth if plane_fit else None, phi_max_deg=model.phi_max_deg, tau=tau,
+                        progress=progress)
+    finally:
+        model.train(was_training)
+
+
+def classical_predictor(rig, size, num_indices: int, min_depth: Optional[float] = None, phi_max_deg: float = 45.0,
+                        stride: Optional[int] = None, device=None) -> Callable[[dict], Prediction]:
+    """``batch -> Prediction`` of the demo's classical sweep (:func:`fastsweep.demo.run_pipeline`),
+    one frame at a time. ``stride`` defaults to :func:`fastsweep.demo.classical_stride` of the
+    image height; ``device`` to the batch's."""
+    from . import demo
+    from .data import fov_mask
+
+    H, W = int(size[0]), int(size[1])
+    md = rig.min_depth if min_depth is None else min_depth
+
+    @torch.no_grad()
+    def predict(batch: dict) -> Prediction:
+        images = batch["images"]
+        dev = torch.device(device) if device is not None else images.device
+        B, K, _, h, w = images.shape
+        s = demo.classical_stride(h) if stride is None else int(stride)
+        masks = batch.get("masks")
+        if masks is None:
+            masks = ~torch.stack([fov_mask(c, device=images.device) for c in rig.cameras])[None].expand(B, -1, -1, -1)
+        outs = []
+        for b in range(B):
+            res = demo.run_pipeline(rig, images[b].permute(0, 2, 3, 1).to(dev), ~masks[b].to(dev), H, W, num_indices,
+                                    stride=s, device=dev, quiet=True, min_depth=md, phi_max_deg=phi_max_deg)
+            outs.append(res["out"])
+        cat = lambda name: torch.cat([getattr(o, name) for o in outs]).float()  # noqa: E731
+        return Prediction(cat("index"), cat("confidence"), cat("entropy"), cat("prob_at_index"), None)
+
+    return predict
+
+
+def evaluate_classical(rig, batches: Iterable[dict], size, num_indices: int, *, min_depth: Optional[float] = None,
+                       phi_max_deg: float = 45.0, stride: Optional[int] = None, device=None, plane_fit: bool = True,
+                       tau: float = 1.0, progress=None) -> dict:
+    """:func:`evaluate` of the demo's classical sweep on ``batches`` (same output as
+    :func:`evaluate_network`)."""
+    md = rig.min_depth if min_depth is None else min_depth
+    return evaluate(classical_predictor(rig, size, num_indices, md, phi_max_deg, stride, device), batches,
+                    num_indices, min_depth=md if plane_fit else None, phi_max_deg=phi_max_deg, tau=tau,
+                    progress=progress)
+
+
+# ---- the table ------------------------------------------------------------------------------------
+
+
+def _fmt(v, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if v is None or not math.isfinite(v) else f"{v:{width}.{digits}f}"
+
+
+def format_table(results: dict) -> str:
+    """The measures of ``{method name: evaluate(...) result}`` as text tables: index errors
+    (Table II), the AUC of each confidence map (Table I) and, when present, normal errors."""
+    name_w = max([16] + [len(n) for n in results])
+    lines = []
+    n_frames = {r["num_frames"] for r in results.values()}
+    lines.append(f"index error, % of the index range (Table II; mean over {'/'.join(map(str, sorted(n_frames)))} "
+                 "frames; lower is better)")
+    lines.append(f"  {'method':<{name_w}} {'MAE':>7} {'RMS':>7} {'>1%':>7} {'>3%':>7} {'>5%':>7} {'s/frame':>8}")
+    for name, r in results.items():
+        m = r["measures"]
+        lines.append(f"  {name:<{name_w}} " + " ".join(_fmt(m.get(k), 7, 2) for k in INDEX_KEYS)
+                     + f" {_fmt(r['seconds_per_frame'], 8, 3)}")
+    lines.append("")
+    lines.append("AUC of each confidence map (Table I; tau = 1; mean over frames; lower is better; "
+                 "OptAUC = perfect ranking, random = 100*eps)")
+    heads = ("g(1,1e-6)", "g(1,1e-3)", "c_hat", "p_hat", "h_hat", "OptAUC", "random")
+    lines.append(f"  {'method':<{name_w}} " + " ".join(f"{h:>9}" for h in heads))
+    for name, r in results.items():
+        m = r["measures"]
+        lines.append(f"  {name:<{name_w}} " + " ".join(_fmt(m.get(k), 9, 3) for k in AUC_KEYS[:-1]))
+    normal_rows = []
+    for name, r in results.items():
+        m = r["measures"]
+        for prefix, label in (("head_normal_", "normal head"), ("plane_fit_normal_", "11x11 plane fit")):
+            if f"{prefix}mean" in m:
+                normal_rows.append((name, label, [m.get(prefix + k) for k in NORMAL_KEYS]))
+    if normal_rows:
+        lines.append("")
+        lines.append("normal angle error, degrees (mean over frames; <t: % of pixels within t degrees; "
+                     "coverage: % of valid pixels with a normal)")
+        heads = ("mean", "median", "rmse", "<11.25", "<22.5", "<30", "coverage")
+        lines.append(f"  {'method':<{name_w}} {'normals':<15} " + " ".join(f"{h:>8}" for h in heads))
+        for name, label, vals in normal_rows:
+            lines.append(f"  {name:<{name_w}} {label:<15} " + " ".join(_fmt(v, 8, 2) for v in vals))
+    return "\n".join(lines)
+
+
+# ---- the command ----------------------------------------------------------------------------------
+
+
+def _json_safe(value):
+    """NaN and infinities as JSON null (strict JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _default_device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def build_parser():
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="fastsweep eval",
+        description="The paper's measures of a trained network on a test set (MAE, RMS, >1/3/5 %; the AUC of "
+                    "gamma, c_hat, p_hat, h_hat with OptAUC; normal angle errors), beside the classical sweep of "
+                    "the demo on the same frames. Prints the tables and writes them as JSON.")
+    ap.add_argument("checkpoint", nargs="?", default="omnimvs_c4_synthetic", metavar="CKPT",
+                    help="a checkpoint of fastsweep train (model.pt / checkpoint.pt) or the name of a shipped "
+                         "model (default: omnimvs_c4_synthetic)")
+    src = ap.add_mutually_exclusive_group()
+    src.add_argument("--data", metavar="DIR", help="an OmniMVS-format dataset with ground truth")
+    src.add_argument("--synthetic", type=int, metavar="N", default=None,
+                     help="N held-out synthetic scenes rendered for the checkpoint's rig (the scenes training "
+                          "validates on; default 8 when --data is not given)")
+    ap.add_argument("--split", default="test", help="split of --data: test (default), train, all, or a list file")
+    ap.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate only the first N frames")
+    ap.add_argument("--batch-size", type=int, default=1)
+    ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
+    ap.add_argument("--ops", choices=("fused", "reference"), default=None, help="override the checkpoint's op choice")
+    ap.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast the network")
+    ap.add_argument("--min-depth", type=float, default=None,
+                    help="--data: the sweep's nearest depth (default: the dataset's omnimvs_sweep_min_depth)")
+    ap.add_argument("--image-scale", type=float, default=None,
+                    help="--data: resize the dataset's images by this factor (default: to the checkpoint rig's "
+                         "image height)")
+    ap.add_argument("--no-classical", action="store_true", help="skip the classical sweep")
+    ap.add_argument("--classical-stride", type=int, default=None, help="feature stride of the classical sweep")
+    ap.add_argument("--no-plane-fit", action="store_true", help="skip the plane-fit normals")
+    ap.add_argument("--out", metavar="FILE.json", default=None, help="write the results here as JSON")
+    ap.add_argument("--quiet", action="store_true")
+    return ap
+
+
+def _data_batches(args, net, device):
+    """The network bound to the dataset's rig and its batches (lazily loaded)."""
+    from . import data as fsdata
+    from .predict import bind_network, capture_scale, resize_frame
+
+    split = None if args.split in ("all", "none", "None") else args.split
+    probe = fsdata.OmniMVSDataset(args.data, size=net.size, num_indices=net.num_indices, split=split,
+                                  min_depth=args.min_depth, require_gt=True, phi_max_deg=net.phi_max_deg)
+    scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, probe.rig)
+    rig = fsdata.scale_rig(probe.rig, scale)
+    bound = bind_network(net, rig, min_depth=probe.min_depth)
+    n = len(probe) if args.frames is None else min(args.frames, len(probe))
+
+    def batches():
+        for s in range(0, n, args.batch_size):
+            items = [resize_frame(probe[i], rig, scale) for i in range(s, min(s + args.batch_size, n))]
+            yield fsdata.collate(items)
+
+    return bound, rig, batches, n, f"{probe.root} ({n} frames, images x{scale:.3g})"
+
+
+def _synthetic_batches(args, net, device):
+    from . import data as fsdata
+
+    n = args.synthetic if args.synthetic is not None else 8
+    seeds = fsdata.validation_seeds(n)
+
+    def batches():
+        for s in range(0, n, args.batch_size):
+            yield fsdata.synthetic_batch(net.rig, seeds[s:s + args.batch_size], net.size, net.num_indices,
+                                         device=device, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg)
+
+    return net, net.rig, batches, n, f"{n} held-out synthetic scenes (fastsweep.data.validation_seeds)"
+
+
+def main(argv=None) -> int:
+    from .checkpoint import load_model
+    from .models import resolve_checkpoint
+
+    args = build_parser().parse_args(argv)
+    device = torch.device(args.device or _default_device())
+    path = resolve_checkpoint(args.checkpoint)
+    net, ckpt = load_model(path, map_location=device, ops=args.ops)
+    if args.data is not None:
+        net, rig, batches, n, source = _data_batches(args, net, device)
+    else:
+        net, rig, batches, n, source = _synthetic_batches(args, net, device)
+    net = net.to(device).eval()
+    C = net.base_channels
+    label = f"network C={C}" + (" +normals" if net.normals else "")
+
+    def bar(what):
+        def step(done):
+            if not args.quiet:
+                sys.stderr.write(f"\r{what}: {done}/{n} frames")
+                sys.stderr.flush()
+                if done >= n:
+                    sys.stderr.write("\n")
+        return step
+
+    results = {label: evaluate_network(net, batches(), amp=args.amp, plane_fit=not args.no_plane_fit,
+                                       progress=bar(label))}
+    if not args.no_classical:
+        results["classical sweep"] = evaluate_classical(
+            rig, batches(), net.size, net.num_indices, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg,
+            stride=args.classical_stride, device=device, plane_fit=not args.no_plane_fit,
+            progress=bar("classical sweep"))
+    H, W = net.size
+    print(f"fastsweep eval: {path} (step {ckpt.get('step')}) on {source}; output {W}x{H}, D={net.num_indices}, "
+          f"device {device}\n")
+    print(format_table(results))
+    if args.out:
+        report = {"checkpoint": os.path.abspath(path), "step": ckpt.get("step"), "model": dict(net.config),
+                  "source": source, "device": str(device), "size": [H, W], "num_indices": net.num_indices,
+                  "min_depth": net.min_depth, "tau": 1.0, "results": results}
+        folder = os.path.dirname(os.path.abspath(args.out))
+        os.makedirs(folder, exist_ok=True)
+        with open(args.out, "w") as fh:
+            json.dump(_json_safe(report), fh, indent=1, allow_nan=False)
+        print(f"\nwrote {args.out}")
+    return 0

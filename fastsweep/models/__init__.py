@@ -1,0 +1,208 @@
+"""Shipped models: small networks trained by the project, each with the recipe that made it and
+the measures it reaches (torchvision's weights pattern: see what a model is before using it).
+
+A model is two files in this folder: ``<name>.pt``, a fastsweep checkpoint without optimiser
+state (loads with ``torch.load(weights_only=True)``), and ``<name>.json``, its metadata::
+
+    {"name", "description", "file": "<name>.pt", "sha256", "bytes", "step",
+     "model": {OmniMVSNet keyword arguments}, "rig": "what the rig is",
+     "recipe": {"command": "fastsweep train ...", "train_config": {...}},
+     "measures": {method: {"measures": {...}, "num_frames", ...}}  (fastsweep eval's results),
+     "measured_on": "what the measures were taken on", "versions": {...}, "created": "YYYY-MM-DD"}
+
+Use::
+
+    from fastsweep.models import load_pretrained, model_info
+    net = load_pretrained()                      # the default model, eval mode, on the CPU
+    print(model_info().recipe["command"], model_info().measures)
+
+and on the command line ``fastsweep predict omnimvs_c4_synthetic --data DIR`` (a shipped name
+works wherever a checkpoint path does). ``python -m fastsweep.models package CKPT --name N
+--command "..." --eval eval.json`` installs a trained checkpoint here with its metadata.
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+
+__all__ = ["DEFAULT", "ModelInfo", "list_models", "model_info", "weights_path", "load_pretrained",
+           "resolve_checkpoint", "package", "main"]
+
+DEFAULT = "omnimvs_c4_synthetic"
+FOLDER = os.path.dirname(os.path.abspath(__file__))
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """The metadata of a shipped model (``<name>.json``); ``meta`` is the whole file."""
+
+    name: str
+    description: str
+    file: str
+    sha256: str | None
+    recipe: dict = field(default_factory=dict)
+    measures: dict = field(default_factory=dict)
+    meta: dict = field(default_factory=dict)
+    folder: str = FOLDER
+
+    @property
+    def path(self) -> str:
+        """The weights file."""
+        return os.path.join(self.folder, self.file)
+
+    @property
+    def installed(self) -> bool:
+        return os.path.isfile(self.path)
+
+
+def list_models(folder: str = FOLDER) -> list:
+    """Names of the models whose metadata is in ``folder`` (weights installed or not)."""
+    return sorted(n[:-5] for n in os.listdir(folder) if n.endswith(".json")) if os.path.isdir(folder) else []
+
+
+def model_info(name: str = DEFAULT, folder: str = FOLDER) -> ModelInfo:
+    """The metadata of shipped model ``name``; ``FileNotFoundError`` naming the file and the
+    models that exist when it is absent."""
+    meta_path = os.path.join(folder, f"{name}.json")
+    if not os.path.isfile(meta_path):
+        have = list_models(folder)
+        raise FileNotFoundError(
+            f"{meta_path}: no shipped model {name!r} (its metadata file is missing); "
+            + (f"shipped models: {', '.join(have)}" if have else "no model is installed in fastsweep/models/ yet "
+               "(train one with `fastsweep train` and install it with `python -m fastsweep.models package`)"))
+    with open(meta_path) as fh:
+        meta = json.load(fh)
+    for key in ("name", "file"):
+        if key not in meta:
+            raise ValueError(f"{meta_path}: metadata has no {key!r} entry")
+    return ModelInfo(name=meta["name"], description=meta.get("description", ""), file=meta["file"],
+                     sha256=meta.get("sha256"), recipe=meta.get("recipe") or {}, measures=meta.get("measures") or {},
+                     meta=meta, folder=folder)
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def weights_path(name: str = DEFAULT, check_hash: bool = True, folder: str = FOLDER) -> str:
+    """The weights file of shipped model ``name``, checked against its metadata's sha256.
+
+    ``FileNotFoundError`` when the metadata or the weights are missing, ``ValueError`` when the
+    file's hash differs from the metadata's (a truncated or replaced file).
+    """
+    info = model_info(name, folder)
+    if not info.installed:
+        raise FileNotFoundError(f"{info.path}: the weights of shipped model {name!r} are not installed (the "
+                                f"metadata {name}.json is there, the weights file is not; reinstall fastsweep or "
+                                "put the file back)")
+    if check_hash and info.sha256:
+        got = _sha256(info.path)
+        if got != info.sha256:
+            raise ValueError(f"{info.path}: sha256 {got} differs from the metadata's {info.sha256} "
+                             "(truncated or replaced weights)")
+    return info.path
+
+
+def load_pretrained(name: str = DEFAULT, map_location="cpu", ops: str | None = None, check_hash: bool = True,
+                    folder: str = FOLDER):
+    """The shipped model ``name`` as an ``OmniMVSNet`` in eval mode on ``map_location``, for its
+    own rig (``net.rig``; :func:`fastsweep.predict.bind_network` rebinds it to another).
+    ``ops`` overrides the saved op choice. Its metadata: :func:`model_info`."""
+    from ..checkpoint import load_model
+
+    net, _ = load_model(weights_path(name, check_hash, folder), map_location=map_location, ops=ops)
+    return net
+
+
+def resolve_checkpoint(spec: str, folder: str = FOLDER) -> str:
+    """A checkpoint path as the commands take it: an existing file, else the name of a shipped
+    model (its checked weights file); ``FileNotFoundError`` naming both when it is neither."""
+    spec = os.fspath(spec)
+    if os.path.isfile(spec):
+        return spec
+    if os.sep not in spec and "/" not in spec and not spec.endswith((".pt", ".pth")):
+        return weights_path(spec, folder=folder)
+    raise FileNotFoundError(f"{spec}: checkpoint not found (and not the name of a shipped model: "
+                            f"{', '.join(list_models(folder)) or 'none installed'})")
+
+
+def package(checkpoint: str, name: str, *, description: str, command: str, eval_results: dict | str | None = None,
+            measured_on: str | None = None, rig: str | None = None, folder: str = FOLDER) -> ModelInfo:
+    """Install a trained checkpoint as shipped model ``name``: ``<name>.pt`` (the checkpoint
+    without optimiser and RNG state) and ``<name>.json`` (metadata: the recipe ``command`` and
+    the training config, ``eval_results`` — a ``fastsweep eval --out`` JSON file or its dict —
+    the sha256). Returns its :class:`ModelInfo`."""
+    import torch
+
+    from ..checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
+    ckpt["optimizer"] = None
+    extra = dict(ckpt.get("extra") or {})
+    extra.pop("rng", None)
+    ckpt["extra"] = extra
+    os.makedirs(folder, exist_ok=True)
+    weights = os.path.join(folder, f"{name}.pt")
+    torch.save(ckpt, weights)
+    if isinstance(eval_results, str):
+        with open(eval_results) as fh:
+            eval_results = json.load(fh)
+    measures = (eval_results or {}).get("results", eval_results or {})
+    meta = {
+        "name": name,
+        "description": description,
+        "file": f"{name}.pt",
+        "sha256": _sha256(weights),
+        "bytes": os.path.getsize(weights),
+        "step": ckpt.get("step"),
+        "model": ckpt["model"],
+        "rig": rig or f"{len(ckpt['rig'].get('cameras', []))} cameras (the checkpoint's rig)",
+        "recipe": {"command": command, "train_config": extra.get("train_config")},
+        "measures": measures,
+        "measured_on": measured_on or (eval_results or {}).get("source"),
+        "versions": ckpt.get("versions"),
+        "created": datetime.date.today().isoformat(),
+    }
+    with open(os.path.join(folder, f"{name}.json"), "w") as fh:
+        json.dump(meta, fh, indent=1)
+    return model_info(name, folder)
+
+
+def main(argv=None) -> int:
+    """``python -m fastsweep.models list | info [NAME] | package CKPT --name ...``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m fastsweep.models", description="The shipped models.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    sub.add_parser("list", help="names of the shipped models")
+    p = sub.add_parser("info", help="a model's metadata (JSON)")
+    p.add_argument("name", nargs="?", default=DEFAULT)
+    p = sub.add_parser("package", help="install a trained checkpoint here with its metadata")
+    p.add_argument("checkpoint")
+    p.add_argument("--name", required=True)
+    p.add_argument("--description", required=True)
+    p.add_argument("--command", required=True, help="the fastsweep train command that made it")
+    p.add_argument("--eval", default=None, metavar="EVAL.json", help="fastsweep eval --out results to record")
+    p.add_argument("--measured-on", default=None)
+    p.add_argument("--rig", default=None, help="a line saying what the rig is")
+    p.add_argument("--folder", default=FOLDER)
+    args = ap.parse_args(argv)
+    if args.cmd == "list":
+        for n in list_models():
+            info = model_info(n)
+            print(f"{n:<28s} {'installed' if info.installed else 'weights missing':<16s} {info.description}")
+    elif args.cmd == "info":
+        print(json.dumps(model_info(args.name).meta, indent=1))
+    else:
+        info = package(args.checkpoint, args.name, description=args.description, command=args.command,
+                       eval_results=args.eval, measured_on=args.measured_on, rig=args.rig, folder=args.folder)
+        print(f"installed {info.path} ({info.meta['bytes']} bytes, sha256 {info.sha256[:12]}...)")
+    return 0
