@@ -149,11 +149,20 @@ def test_bind_network_keeps_weights_and_rebuilds_geometry(checkpoints):
     for name, p in bound.named_parameters():
         assert torch.equal(p, old[name]), name
     assert torch.equal(bound.features.stem[1].running_mean, net.features.stem[1].running_mean)
-    # what follows from the rig and the hypotheses is the new rig's, not the checkpoint's
-    assert torch.equal(bound.sweep.inverse_depths, fresh.sweep.inverse_depths)
-    assert not torch.equal(bound.sweep.inverse_depths, net.sweep.inverse_depths)
-    assert torch.allclose(bound.sweep.grid, fresh.sweep.grid, rtol=0, atol=0, equal_nan=True)
-    assert not torch.allclose(bound.sweep.grid, net.sweep.grid, equal_nan=True)
+    # what follows from the rig and the hypotheses (every other buffer: the sweep's packed
+    # cameras and inverse depths, ray tables) is the new rig's, not the checkpoint's
+    bn = {n for n, _ in bound.named_buffers() if "running_" in n or "num_batches_tracked" in n}
+    others = {n: b for n, b in bound.named_buffers() if n not in bn}
+    fresh_buffers, net_buffers = dict(fresh.named_buffers()), dict(net.named_buffers())
+    assert "sweep.inverse_depths" in others
+    for n, b in others.items():
+        assert torch.allclose(b, fresh_buffers[n], rtol=0, atol=0, equal_nan=True), n
+    assert not torch.equal(bound.sweep.inverse_depths, net_buffers["sweep.inverse_depths"])
+    with torch.no_grad():
+        batch = fsdata.synthetic_batch(rig, [3], bound.size, bound.num_indices, min_depth=0.7)
+        fresh.load_state_dict({k: v for k, v in net.state_dict().items() if k not in others}, strict=False)
+        a, b = bound.eval()(batch["images"], batch["masks"]), fresh.eval()(batch["images"], batch["masks"])
+    assert torch.equal(a.index, b.index) and torch.equal(a.confidence, b.confidence)
 
 
 def _ray_image(rig):
