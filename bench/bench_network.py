@@ -7,10 +7,10 @@ step, and the deployment latency (bench/gpu_check.py section ``network``).
 2. One training step at the paper's recipe — forward, ``L_conf + λ_n·L_normal``, backward, SGD
    (lr 0.003) — at C = 16, batch 4, 640×160, D = 96 on the default rig (4 × 768×800 fisheyes;
    random images and targets, it is a timing): ``ops="fused"`` vs ``ops="reference"``, float32
-   and bfloat16 autocast, eager and ``torch.compile``. GPU time (the whole step, SGD update
-   included, replayed from a CUDA graph), wall time (back-to-back steps), peak memory, and a
-   profile of one step split by kernel into the three ops, the convolutions, the optimiser and
-   the rest.
+   and bfloat16 autocast, eager and ``torch.compile`` (and ``checkpoint=True`` once). GPU time
+   (the whole step, SGD update included, replayed from a CUDA graph), wall time (back-to-back
+   steps), peak memory, and a profile of one step split by kernel into the three ops, the
+   convolutions, BatchNorm + activations, the optimiser and the rest.
 3. Deployment latency: batch 1, ``normals=False``, ``eval()``, C = 4/8/16; eager, CUDA graph,
    ``torch.compile``, compile + CUDA graph; float32 and bfloat16 autocast; ms per frame (each
    call synchronised: what one frame waits) and frames per second.
@@ -316,8 +316,8 @@ def check_correctness(seed=None) -> list[dict]:
 class _TrainCase:
     def __init__(self, rig, ops, dtype_name, mode, data):
         self.ops, self.dtype_name, self.mode = ops, dtype_name, mode
-        self.net = OmniMVSNet(rig, ops=ops, **TRAIN).to(DEVICE).train()
-        self.fwd = torch.compile(self.net) if mode == "compile" else self.net
+        self.net = OmniMVSNet(rig, ops=ops, checkpoint=mode.endswith("checkpoint"), **TRAIN).to(DEVICE).train()
+        self.fwd = torch.compile(self.net) if mode.startswith("compile") else self.net
         self.opt = torch.optim.SGD(self.net.parameters(), lr=LR)
         self.images, self.targets = data
 
@@ -464,6 +464,8 @@ def gpu_section(ctx) -> dict:
         for dtype_name in DTYPES:
             for ops in ("fused", "reference"):
                 train.append(train_row(rig, ops, dtype_name, "eager", data, ctx.out_dir))
+        # torch.utils.checkpoint on the hourglass's blocks: the memory it saves, the time it costs
+        train.append(train_row(rig, "fused", "bfloat16", "eager+checkpoint", data, ctx.out_dir))
 
         h, w = rig.cameras[0].image_size
         img1 = torch.rand(1, len(rig), 3, h, w, device=DEVICE, generator=torch.Generator(device=DEVICE).manual_seed(1))

@@ -4,8 +4,9 @@
 Wrap-around along x without a padded copy: the convolution runs with zero padding along x (the
 native cuDNN path), then the few border columns whose taps cross the seam are recomputed from a
 narrow slab of wrapped columns and written over the zero-padded ones. ``F.pad(mode="circular")``
-would give the same numbers but copy every volume once more — and keep that copy alive for the
-backward — which at the paper's sizes is ~0.6 GB per 3D convolution at batch 4.
+would give the same numbers but copy every volume once more and keep that copy alive for the
+backward (~0.6 GB per 3D convolution at the paper's sizes, batch 4, float32); here the price is
+one transient copy of the output's gradient in the backward (autograd's ``CopySlices``).
 """
 
 from __future__ import annotations
@@ -17,30 +18,33 @@ from torch import Tensor, nn
 __all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "SepConv3d", "SepConvTranspose3d", "ResBlock2d"]
 
 
-def _fix_conv_edges(out: Tensor, x: Tensor, conv, weight: Tensor, bias, stride, padding) -> Tensor:
-    """Overwrite, in ``out`` (the zero-padded convolution of ``x``), the columns whose window
-    crosses the seam with the circular result. ``conv(slab, weight, bias, stride, padding)`` is
-    ``F.conv2d``/``F.conv3d`` with ``padding`` zero along x."""
-    kw, s, p = weight.shape[-1], stride[-1], padding[-1]
+def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Tensor:
+    """Overwrite, in ``out`` (the convolution of ``x`` zero-padded by p along x), the columns whose
+    window crosses the seam with the circular result; ``conv(slab)`` is the same convolution
+    without padding along x, kernel width kw, stride s."""
     W, Wo = x.shape[-1], out.shape[-1]
-    pad = tuple(padding[:-1]) + (0,)
     # Each slab yields one column more than it must: CPU bfloat16 convolutions with stride 2 and
     # an output of width 1 return wrong numbers (torch 2.13, measured), width 2 is right.
     nl = -(-p // s)  # left columns j < p/s read x[-1], x[-2], ...
     if nl:
         slab = torch.cat([x[..., W - p:], x[..., :s * nl - p + kw]], -1)
-        out[..., :nl] = conv(slab, weight, bias, stride, pad)[..., :nl]
+        out[..., :nl] = conv(slab)[..., :nl]
     jr = -(-(W + p - kw + 1) // s)  # first right column whose window passes x[W-1]
     if jr < Wo:
         slab = torch.cat([x[..., s * (jr - 1) - p:], x[..., :s * (Wo - 1) - p + kw - W]], -1)
-        out[..., jr:] = conv(slab, weight, bias, stride, pad)[..., 1:]
+        out[..., jr:] = conv(slab)[..., 1:]
     return out
 
 
-class _WrapConvMixin:
-    """Convolution with circular padding along x (the last axis), zero padding elsewhere."""
+class _WrapConv:
+    """Convolution with circular padding along x (the last axis), zero padding elsewhere; mixed
+    into ``nn.Conv2d`` / ``nn.Conv3d`` (``_functional`` is their ``F.conv2d`` / ``F.conv3d``)."""
 
-    def _check_wrap(self):
+    _functional = None
+
+    def __init__(self, *args, wrap_x: bool = True, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.wrap_x = bool(wrap_x)
         if not self.wrap_x:
             return
         if isinstance(self.padding, str) or self.padding_mode != "zeros":
@@ -52,53 +56,38 @@ class _WrapConvMixin:
                              f"along x, got kernel {self.kernel_size}, padding {self.padding}, "
                              f"dilation {self.dilation}, groups {self.groups}")
 
-    def _wrap_forward(self, x: Tensor, conv) -> Tensor:
-        out = self._conv_forward(x, self.weight, self.bias)
-        if not self.wrap_x or self.padding[-1] == 0:
-            return out
-        if x.shape[-1] < 2 * self.kernel_size[-1] + 2 * self.stride[-1]:
+    def _unpadded_x(self, t: Tensor) -> Tensor:
+        pad = tuple(self.padding[:-1]) + (0,)
+        return type(self)._functional(t, self.weight, self.bias, self.stride, pad, self.dilation, self.groups)
+
+    def forward(self, x: Tensor) -> Tensor:
+        kw, s, p = self.kernel_size[-1], self.stride[-1], self.padding[-1]
+        if not self.wrap_x or p == 0:
+            return self._conv_forward(x, self.weight, self.bias)
+        W = x.shape[-1]
+        if W < 2 * kw + 2 * s:
             # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
-            p, W = self.padding[-1], x.shape[-1]
-            xp = x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W)
-            return conv(xp, self.weight, self.bias, self.stride, tuple(self.padding[:-1]) + (0,))
-        return _fix_conv_edges(out, x, conv, self.weight, self.bias, self.stride, self.padding)
+            return self._unpadded_x(x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W))
+        return _fix_conv_edges(self._conv_forward(x, self.weight, self.bias), x, self._unpadded_x, kw, s, p)
 
 
-class WrapConv2d(_WrapConvMixin, nn.Conv2d):
+class WrapConv2d(_WrapConv, nn.Conv2d):
     """``nn.Conv2d`` whose columns wrap around (``wrap_x=True``); rows keep zero padding.
 
     ``forward(x)``: ``(B, C_in, H, W)`` -> ``(B, C_out, H', W')``, as ``nn.Conv2d`` would give on
     the circularly padded input.
     """
 
-    def __init__(self, *args, wrap_x: bool = True, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.wrap_x = bool(wrap_x)
-        self._check_wrap()
-
-    def forward(self, x: Tensor) -> Tensor:
-        def conv(t, w, b, s, p):
-            return F.conv2d(t, w, b, s, p, self.dilation, self.groups)
-
-        return self._wrap_forward(x, conv)
+    _functional = staticmethod(F.conv2d)
 
 
-class WrapConv3d(_WrapConvMixin, nn.Conv3d):
+class WrapConv3d(_WrapConv, nn.Conv3d):
     """``nn.Conv3d`` whose x axis (the last one) wraps around; D and H keep zero padding.
 
     ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D', H', W')``.
     """
 
-    def __init__(self, *args, wrap_x: bool = True, **kwargs):
-        super().__init__(*args, **kwargs)
-        self.wrap_x = bool(wrap_x)
-        self._check_wrap()
-
-    def forward(self, x: Tensor) -> Tensor:
-        def conv(t, w, b, s, p):
-            return F.conv3d(t, w, b, s, p, self.dilation, self.groups)
-
-        return self._wrap_forward(x, conv)
+    _functional = staticmethod(F.conv3d)
 
 
 class WrapConvTranspose3d(nn.ConvTranspose3d):

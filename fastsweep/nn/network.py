@@ -117,7 +117,8 @@ class Hourglass3d(nn.Module):
 
     def _run(self, block: nn.Module, x: Tensor) -> Tensor:
         if self.checkpoint and torch.is_grad_enabled():
-            return _checkpoint(block, x, use_reentrant=False)
+            # no random ops in the blocks: skipping the RNG state save keeps CUDA-graph capture legal
+            return _checkpoint(block, x, use_reentrant=False, preserve_rng_state=False)
         return block(x)
 
     def forward(self, S: Tensor):
