@@ -96,7 +96,7 @@ def frame_measures(index, confidence, entropy, prob_at_index, gt_index, valid, n
 
 
 def _mean_over_frames(rows: list) -> dict:
-    keys = [k for k in rows[0] if k != "name"] if rows else []
+    keys = list(dict.fromkeys(k for r in rows for k in r if k != "name"))
     out = {}
     for k in keys:
         vals = [r[k] for r in rows if k in r and math.isfinite(r[k])]
@@ -338,7 +338,9 @@ def build_parser():
     src.add_argument("--synthetic", type=int, metavar="N", default=None,
                      help="N held-out synthetic scenes rendered for the checkpoint's rig (the scenes training "
                           "validates on; default 8 when --data is not given)")
-    ap.add_argument("--split", default="test", help="split of --data: test (default), train, all, or a list file")
+    ap.add_argument("--split", default=None,
+                    help="split of --data: test, train, all, or a list file (default: test when the dataset has "
+                         "one, else all frames)")
     ap.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate only the first N frames")
     ap.add_argument("--batch-size", type=int, default=1)
     ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
@@ -362,20 +364,31 @@ def _data_batches(args, net, device):
     from . import data as fsdata
     from .predict import bind_network, capture_scale, resize_frame
 
-    split = None if args.split in ("all", "none", "None") else args.split
-    probe = fsdata.OmniMVSDataset(args.data, size=net.size, num_indices=net.num_indices, split=split,
-                                  min_depth=args.min_depth, require_gt=True, phi_max_deg=net.phi_max_deg)
-    scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, probe.rig)
-    rig = fsdata.scale_rig(probe.rig, scale)
-    bound = bind_network(net, rig, min_depth=probe.min_depth)
-    n = len(probe) if args.frames is None else min(args.frames, len(probe))
+    def dataset(split):
+        return fsdata.OmniMVSDataset(args.data, size=net.size, num_indices=net.num_indices, split=split,
+                                     min_depth=args.min_depth, require_gt=True, phi_max_deg=net.phi_max_deg)
+
+    if args.split is None:
+        try:
+            ds, what = dataset("test"), "test split"
+        except FileNotFoundError as e:
+            if "split=" not in str(e):
+                raise  # a missing image or ground truth, not a missing split list
+            ds, what = dataset(None), "all frames: no test split"
+    else:
+        split = None if args.split in ("all", "none", "None") else args.split
+        ds, what = dataset(split), f"split {args.split}"
+    scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, ds.rig)
+    rig = fsdata.scale_rig(ds.rig, scale)
+    bound = bind_network(net, rig, min_depth=ds.min_depth)
+    n = len(ds) if args.frames is None else min(args.frames, len(ds))
 
     def batches():
         for s in range(0, n, args.batch_size):
-            items = [resize_frame(probe[i], rig, scale) for i in range(s, min(s + args.batch_size, n))]
+            items = [resize_frame(ds[i], rig, scale) for i in range(s, min(s + args.batch_size, n))]
             yield fsdata.collate(items)
 
-    return bound, rig, batches, n, f"{probe.root} ({n} frames, images x{scale:.3g})"
+    return bound, rig, batches, n, f"{ds.root} ({what}, {n} frames, images x{scale:.3g})"
 
 
 def _synthetic_batches(args, net, device):

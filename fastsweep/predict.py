@@ -221,7 +221,7 @@ def write_frame(folder: str, pred: dict, panorama: torch.Tensor, *, q_max: float
     pano = panorama.permute(1, 2, 0).cpu().numpy()
     src = "normal head" if pred["normals_source"] == "head" else "11x11 plane fit"
     panels = {
-        "panorama.png": _rgb_panel(pano, "stitched panorama (cameras sampled at the predicted depth)"),
+        "panorama.png": _rgb_panel(pano, "panorama at the predicted depth"),
         "inverse_depth.png": _with_bar(inv, "inverse depth (1/m)", 0.0, q_max, cv2.COLORMAP_MAGMA),
         "confidence.png": _with_bar(conf, "confidence c_hat", 0.0, 1.0, cv2.COLORMAP_VIRIDIS),
         "normals.png": _rgb_panel(np.nan_to_num(0.5 - 0.5 * normals, nan=1.0), f"normals ({src})"),

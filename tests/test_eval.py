@@ -166,12 +166,19 @@ def test_eval_cli_on_an_omnimvs_fixture(checkpoints, tmp_path, capsys):
     assert main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--out", str(out),
                  "--quiet"]) == 0
     report = json.loads(out.read_text())
-    assert "2 frames" in report["source"]
+    assert "test split, 2 frames" in report["source"]
     for name, res in report["results"].items():
         _check_result(res, head=False)
         assert [f["name"] for f in res["frames"]] == ["set/00002", "set/00003"]
+    # without a test list: every frame
+    (root / "test.txt").unlink()
+    assert main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--out", str(out), "--quiet",
+                 "--no-classical", "--frames", "2"]) == 0
+    report = json.loads(out.read_text())
+    assert "all frames" in report["source"] and list(report["results"]) == ["network C=2"]
+    assert [f["name"] for f in report["results"]["network C=2"]["frames"]] == ["set/00001", "set/00002"]
     capsys.readouterr()
-    # no ground truth: a clear error naming the folder
+    # no ground truth: a clear error naming the file
     (root / "omnidepth_gt_32" / "00002.tiff").rename(root / "moved.tiff")
     with pytest.raises(FileNotFoundError, match="00002"):
         main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--quiet"])
