@@ -42,6 +42,7 @@ from .geometry import (
     inverse_depth_to_index,
     inverse_depths,
     normals_from_index,
+    normals_from_index_plane_fit,
     sweep_grid,
 )
 from .ops import resample, softargmax_confidence, sweep
@@ -53,6 +54,7 @@ __all__ = [
     "CameraModel", "OCamModel", "KannalaBrandtModel", "Rig", "rodrigues", "load_omnimvs_images",
     "equirect_rays", "inverse_depths", "index_to_inverse_depth", "inverse_depth_to_index",
     "index_to_depth", "depth_to_index", "sweep_grid", "index_to_points", "normals_from_index",
+    "normals_from_index_plane_fit",
     "sweep", "softargmax_confidence", "resample", "SoftArgmaxOutput",
     "reference", "losses", "metrics",
 ]
