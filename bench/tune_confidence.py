@@ -14,7 +14,6 @@ import sys
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
-import triton  # noqa: E402
 
 from bench import harness  # noqa: E402
 from fastsweep.kernels import confidence as K  # noqa: E402
@@ -41,7 +40,7 @@ def sweep(B: int, D: int, bw: float) -> list[dict]:
     bwd_bytes = B * HW * (2 * D * 4 + 32)
     rows = []
     for bp, bd, nw in tiles():
-        grid = (triton.cdiv(HW, bp), B)
+        grid = K._grid(HW, B)(dict(BLOCK_P=bp))  # the batch folded into x, as the launchers do
         tile = dict(BLOCK_P=bp, BLOCK_D=bd, num_warps=nw)
         nxt = harness.rotating(Vs)
 

@@ -7,11 +7,13 @@ CUDA-graph replays (host-bound eager timings pick at random at these sizes) and 
 launches the plain JIT kernel with the winner.
 
 Under ``TRITON_INTERPRET=1`` it launches a fixed small tile, so the interpreter tests cross
-several tiles and chunks.
+several tiles and chunks. :meth:`Tuned.forcing` launches a given tile instead, anywhere: the tests
+and the GPU check run every candidate through the same path.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Callable, Sequence
 
@@ -25,7 +27,9 @@ class Tuned:
     """A ``@triton.jit`` kernel plus candidate tiles ``{"BLOCK_P": .., "BLOCK_D": .., "num_warps": ..}``.
 
     ``grid(cfg)`` maps a tile to the launch grid; ``key`` is anything hashable that decides the
-    best tile (shapes, flags, dtype). ``cache`` holds the choices, for reports.
+    best tile (shapes, flags, dtype, layout). The device is added here, from the first tensor in
+    ``args`` (two different cards in one process each get their own choice): ``cache`` maps
+    ``(device index, key)`` to the chosen tile, for reports.
     """
 
     def __init__(self, kernel, configs: Sequence[dict], interpret_config: dict):
@@ -33,15 +37,28 @@ class Tuned:
         self.configs = [dict(c) for c in configs]
         self.interpret_config = dict(interpret_config)
         self.cache: dict = {}
+        self._forced = None
 
     def __call__(self, key, grid: Callable[[dict], tuple], args: tuple, flags: dict) -> None:
-        if INTERPRET:
-            cfg = self.interpret_config
-        else:
-            cfg = self.cache.get(key)
-            if cfg is None:
-                cfg = self._choose(key, grid, args, flags)
+        cfg = self._forced
+        if cfg is None:
+            if INTERPRET:
+                cfg = self.interpret_config
+            else:
+                key = (_device_index(args), key)
+                cfg = self.cache.get(key)
+                if cfg is None:
+                    cfg = self._choose(key, grid, args, flags)
         self._launch(cfg, grid, args, flags)
+
+    @contextlib.contextmanager
+    def forcing(self, cfg: dict):
+        """Launch ``cfg`` (any tile, candidate or not) inside the ``with`` block, tuned or not."""
+        prev, self._forced = self._forced, dict(cfg)
+        try:
+            yield
+        finally:
+            self._forced = prev
 
     def _launch(self, cfg, grid, args, flags):
         self.kernel[grid(cfg)](*args, **flags, **cfg)
@@ -66,3 +83,10 @@ class Tuned:
             raise RuntimeError(f"{self.kernel.__name__}: no candidate tile fits this GPU for key {key}")
         self.cache[key] = best
         return best
+
+
+def _device_index(args) -> int:
+    for a in args:
+        if isinstance(a, torch.Tensor):
+            return a.get_device()  # −1 on the CPU; a plain int, cheaper than a torch.device
+    return -1

@@ -4,13 +4,19 @@ Forward: one pass over ``V (B, D, H, W)``. A program owns a tile of pixels and w
 axis in chunks of ``BLOCK_D`` rows, keeping the running max ``m``, ``s = Σ e^{V−m}``,
 ``Σ d·e^{V−m}`` and ``Σ (V−m)·e^{V−m}`` (rebased whenever ``m`` grows, as in flash attention).
 Keeping v̂ relative to m gives the entropy as ``log s − Σ(V−m)e^{V−m}/s`` with no cancellation of
-two large numbers. p̂ needs V at ⌊d̂⌋ and ⌈d̂⌉: two gathers per pixel after the pass.
+two large numbers. p̂ needs V at ⌊d̂⌋ and ⌈d̂⌉: two gathers per pixel after the pass, taken as
+``exp((V − m) − log s)`` so that its error does not grow with |V|.
 
-Backward: one more pass, ``dV_k = P_k·[g_d(k − d̂) + g_v(1 + V_k − v̂) − g_h(V_k − v̂)]`` with
-``P_k = exp(V_k − ℓ)`` recomputed from the saved ℓ: P is never stored.
+Backward: one more pass, ``dV_k = P_k·[g_d(k − d̂) + g_v + (g_v − g_h)(V_k − v̂)]`` with
+``P_k = exp(V_k − ℓ)`` recomputed from the saved ℓ: P is never stored. ``V_k − v̂`` is formed
+before any product, so the error is relative to ``P_k·(V_k − v̂)``, not to ``|V|`` (a folded
+``c + a·V_k`` lost 1e-3 at |V| = 1e4 and overflowed to NaN at 3e38).
 
-All offsets are int64 (volumes past 2³¹ elements index correctly). ``V = −inf`` is a masked
-hypothesis (P = 0, contributes nothing); an all-``−inf`` pixel yields NaN outputs and NaN dV.
+All offsets are int64 (volumes past 2³¹ elements index correctly). The batch is folded into the
+grid's x axis (no 65535 limit). Conventions (reference/confidence.py): ``V = −inf`` is a masked
+hypothesis (P = 0, contributes nothing, also as a prefix of any length); an all-``−inf`` pixel
+yields NaN outputs (ℓ = −inf) and NaN dV; a ``+inf`` or NaN response makes the pixel's every
+output and dV NaN; finite logits of any size, ``−3e38`` beside ``3e38`` included, stay finite.
 """
 
 from __future__ import annotations
@@ -50,9 +56,12 @@ def _pixel_offsets(offs_p, W, s_h, s_w, FLAT: tl.constexpr):
 
 @triton.jit
 def _pixel_tile(HW, BLOCK_P: tl.constexpr):
-    # grid = (pixel tiles, batch); int64 from here on so offsets never wrap past 2³¹
-    b = tl.program_id(1).to(tl.int64)
-    offs_p = tl.program_id(0).to(tl.int64) * BLOCK_P + tl.arange(0, BLOCK_P).to(tl.int64)
+    # grid = (batch × pixel tiles,): the batch folded into x, whose limit is 2³¹ − 1 (y stops at
+    # 65535); one division per program. int64 from here on so offsets never wrap past 2³¹
+    pid = tl.program_id(0)
+    n_tiles = tl.cdiv(HW, BLOCK_P)
+    b = (pid // n_tiles).to(tl.int64)
+    offs_p = (pid % n_tiles).to(tl.int64) * BLOCK_P + tl.arange(0, BLOCK_P).to(tl.int64)
     return b, offs_p, offs_p < HW
 
 
@@ -60,7 +69,7 @@ def _pixel_tile(HW, BLOCK_P: tl.constexpr):
 def _softargmax_fwd_kernel(
     V,  # *fp16/bf16/fp32: responses (B, D, H, W), any strides
     IDX, EXP, CONF, ENT, PROB, LSE,  # *fp32: (B, H, W) contiguous outputs
-    D, HW, W,  # sizes (the grid's y axis walks the batch)
+    D, HW, W,  # sizes
     s_b, s_d, s_h, s_w,  # V's strides (elements)
     lambda_v,  # confidence scale
     FLAT: tl.constexpr,
@@ -80,16 +89,20 @@ def _softargmax_fwd_kernel(
         v = tl.load(v_base[None, :] + offs_d.to(tl.int64)[:, None] * s_d, mask=mask,
                     other=float("-inf")).to(tl.float32)
         m_new = tl.maximum(m, tl.max(v, 0))
-        # while every hypothesis so far is −inf, m_new = −inf: shift by 0 so nothing is NaN
+        # while every hypothesis so far is −inf, m_new = −inf: shift by 0 so nothing is NaN, but
+        # keep m = −inf, so that a masked prefix leaves no trace (a shift of 0 kept as the max
+        # underflowed every later e^{V−m} for logits below −104)
         m_ref = tl.where(m_new == float("-inf"), 0.0, m_new)
-        alpha = tl.exp(m - m_ref)
+        # m − m_ref is −inf after a masked prefix, and overflows to −inf on a jump from −3e38 to
+        # 3e38; clamped, alpha is still 0 and alpha·(m − m_ref)·s is 0 instead of 0·inf = NaN
+        dm = tl.maximum(m - m_ref, -1e30)
+        alpha = tl.exp(dm)
         e = tl.exp(v - m_ref[None, :])
         rel = tl.where(e > 0, v - m_ref[None, :], 0.0)
-        shift = tl.where(s > 0, (m - m_ref) * s, 0.0)
-        sv = alpha * (sv + shift) + tl.sum(rel * e, 0)
+        sv = alpha * (sv + dm * s) + tl.sum(rel * e, 0)
         s = alpha * s + tl.sum(e, 0)
         sd = alpha * sd + tl.sum(offs_d.to(tl.float32)[:, None] * e, 0)
-        m = m_ref
+        m = m_new
 
     index = sd / s
     vrel = sv / s
@@ -108,7 +121,8 @@ def _softargmax_fwd_kernel(
     i1 = tl.minimum(i0 + 1, D - 1)
     v0 = tl.load(v_base + i0 * s_d, mask=mask_p, other=0.0).to(tl.float32)
     v1 = tl.load(v_base + i1 * s_d, mask=mask_p, other=0.0).to(tl.float32)
-    prob = (1.0 - t) * tl.exp(v0 - lse) + t * tl.exp(v1 - lse)
+    # V − m is exact-ish at any |V|; V − ℓ would carry ℓ's rounding, ulp(|V|)
+    prob = (1.0 - t) * tl.exp((v0 - m) - log_s) + t * tl.exp((v1 - m) - log_s)
     prob = tl.where(index == index, prob, index)
 
     out = b * HW + offs_p
@@ -157,9 +171,7 @@ def _softargmax_bwd_kernel(
         gv += lambda_v * c * (1.0 - c) * tl.load(GC + pix, mask=mask_p, other=0.0)
     if HAS_GH:
         gh = tl.load(GH + pix, mask=mask_p, other=0.0)
-    # dV_k = P_k·[g_d·k + c0 + (g_v − g_h)·V_k] with the per-pixel constant folded once
     a = gv - gh
-    c0 = gv - gd * index - a * vhat
     v_base = V + b * s_b + _pixel_offsets(offs_p, W, s_h, s_w, FLAT)
     g_base = DV + b * t_b + _pixel_offsets(offs_p, W, t_h, t_w, FLAT_DV)
     for d0 in range(0, D, BLOCK_D):
@@ -168,8 +180,15 @@ def _softargmax_bwd_kernel(
         od = offs_d.to(tl.int64)[:, None]
         v = tl.load(v_base[None, :] + od * s_d, mask=mask, other=0.0).to(tl.float32)
         p = tl.exp(v - lse[None, :])
-        dv = p * (gd[None, :] * offs_d.to(tl.float32)[:, None] + c0[None, :] + a[None, :] * v)
-        dv = tl.where(p == 0, 0.0, dv)  # masked hypotheses: exactly 0, not 0·inf
+        # differences first, then products: the error is relative to P_k·(V_k − v̂) and
+        # P_k·(k − d̂), whatever |V| (no c + a·V_k cancelling two numbers of |V|'s size)
+        w = gv[None, :] + a[None, :] * (v - vhat[None, :])
+        if HAS_GD:
+            w += gd[None, :] * (offs_d.to(tl.float32)[:, None] - index[None, :])
+        dv = p * w
+        # masked or underflowed hypotheses: exactly 0, not 0·inf (V_k − v̂ = −inf for −3e38
+        # beside 3e38); a pixel with ℓ = ±inf or NaN has p = NaN and keeps its NaN
+        dv = tl.where(p == 0, 0.0, dv)
         tl.store(g_base[None, :] + od * t_d, dv.to(DV.dtype.element_ty), mask=mask)
 
 
@@ -177,12 +196,30 @@ _fwd = Tuned(_softargmax_fwd_kernel, _FWD_TILES, _INTERPRET_TILE)
 _bwd = Tuned(_softargmax_bwd_kernel, _BWD_TILES, _INTERPRET_TILE)
 
 
+_MAX_PROGRAMS = 2**31 - 1  # the grid's x axis
+
+
 def _grid(HW: int, B: int):
-    return lambda cfg: (triton.cdiv(HW, cfg["BLOCK_P"]), B)
+    def grid(cfg):
+        n = B * triton.cdiv(HW, cfg["BLOCK_P"])
+        if n > _MAX_PROGRAMS:
+            raise ValueError(f"V: batch {B} × {HW} pixels needs {n} programs of {cfg['BLOCK_P']} pixels, more than "
+                             f"the grid's 2^31 − 1: split the batch")
+        return (n,)
+    return grid
 
 
 def _flat(t: torch.Tensor) -> bool:
     return t.shape[2] == 1 or t.stride(2) == t.shape[3] * t.stride(3)
+
+
+def _layout(t: torch.Tensor) -> str:
+    # what the best tile depends on beyond the sizes: pixels contiguous (each chunk of BLOCK_D
+    # rows is BLOCK_D coalesced row segments) or D innermost (channels-last: each pixel's
+    # hypotheses are contiguous, a chunk is BLOCK_P short runs)
+    if t.shape[1] > 1 and t.stride(1) == 1:
+        return "d_inner"
+    return "w_inner" if t.stride(3) == 1 or t.shape[3] == 1 else "strided"
 
 
 def _check_kernel_input(V: torch.Tensor) -> None:
@@ -209,7 +246,7 @@ def softargmax_confidence_forward(V: torch.Tensor, lambda_v: float):
         return tuple(outs)
     args = (V, *outs, D, HW, W, *V.stride(), float(lambda_v))
     flags = {"FLAT": _flat(V)}
-    _fwd((B, D, HW, V.dtype, *flags.values()), _grid(HW, B), args, flags)
+    _fwd((B, D, HW, V.dtype, _layout(V), *flags.values()), _grid(HW, B), args, flags)
     return tuple(outs)
 
 
@@ -251,5 +288,5 @@ def softargmax_confidence_backward(V, index, expectation, confidence, logsumexp,
     # an absent gradient's pointer is never read: any float32 map stands in for it
     grads = [saved[0] if g is None else g for g in grads]
     args = (V, dV, *saved, *grads, D, HW, W, *V.stride(), *dV.stride(), float(lambda_v))
-    _bwd((B, D, HW, V.dtype, *flags.values()), _grid(HW, B), args, flags)
+    _bwd((B, D, HW, V.dtype, _layout(V), _layout(dV), *flags.values()), _grid(HW, B), args, flags)
     return dV

@@ -3,9 +3,19 @@
 With ``ℓ = logsumexp_d V_d`` and ``P_d = exp(V_d − ℓ)``: ``d̂ = Σ d·P_d``, ``v̂ = Σ V_d·P_d``,
 ``ĉ = σ(λ_v·v̂)``, ``ĥ = ℓ − v̂``, ``p̂`` = P at d̂ (linear between ⌊d̂⌋ and ⌈d̂⌉).
 
-A hypothesis with ``V_d = −inf`` is masked: it has ``P_d = 0`` and adds nothing (the limit of
-``V·P``, not the ``−inf·0 = NaN`` of the literal product). A pixel whose every hypothesis is
-``−inf`` has no distribution: all its outputs are NaN.
+Everything is computed from ``Z = V − m`` with the pixel's maximum ``m``: ``s = Σ e^Z``,
+``P = e^Z / s``, ``ℓ = m + log s``, ``v̂ = m + Σ Z·P``, ``ĥ = log s − Σ Z·P``. So a common offset
+of the logits changes nothing but ``v̂`` and ``ℓ`` (which carry it), and the entropy never
+subtracts two numbers of the logits' size.
+
+Conventions (README, *Conventions*):
+
+* ``V_d = −inf`` is a masked hypothesis: ``P_d = 0`` and it adds nothing (the limit of ``V·P``,
+  not the ``−inf·0 = NaN`` of the literal product). A pixel whose every hypothesis is ``−inf``
+  has no distribution: every output is NaN except ``ℓ = −inf``.
+* A pixel with a ``+inf`` or NaN response (a float16 overflow, say) has no finite distribution:
+  all six outputs are NaN (like ``torch.softmax``, whose output is NaN there), and so is its dV.
+* Finite logits of any size, ``±3e38`` in one pixel included, give finite outputs.
 """
 
 from __future__ import annotations
@@ -18,6 +28,24 @@ from fastsweep.types import SoftArgmaxOutput
 
 def _masked(V: torch.Tensor) -> torch.Tensor:
     return torch.where(V == float("-inf"), torch.zeros_like(V), V)
+
+
+def _shifted(X: torch.Tensor):
+    """The pixel's maximum m ``(B, 1, H, W)`` (detached: a shift the outputs do not depend on),
+    whether it is finite, ``Z = V − m``, ``E = e^Z`` and ``s = Σ E`` ``(B, 1, H, W)``."""
+    m = X.amax(1, keepdim=True).detach()
+    finite = torch.isfinite(m)  # −inf: all masked; +inf or NaN: no finite distribution
+    Z = X - torch.where(finite, m, torch.zeros_like(m))
+    E = torch.exp(Z)
+    return m, finite, Z, E, E.sum(1, keepdim=True)
+
+
+def probabilities(V: torch.Tensor) -> torch.Tensor:
+    """``P_d = exp(V_d − ℓ)`` ``(B, D, H, W)`` (float32, float64 for float64 V), computed as
+    ``e^{V−m}/Σ e^{V−m}``; NaN over a pixel without a finite distribution."""
+    X = _validate.confidence_args(V).to(_validate.acc_dtype(V))
+    _, finite, _, E, s = _shifted(X)
+    return torch.where(finite, E / s, torch.full_like(E, float("nan")))
 
 
 def prob_at(P: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -42,20 +70,29 @@ def softargmax_confidence(V: torch.Tensor, lambda_v: float = 0.5) -> SoftArgmaxO
 
     Returns:
         :class:`~fastsweep.types.SoftArgmaxOutput` of ``(B, H, W)`` tensors, float32 (float64 for
-        float64 V). Differentiable in V through plain ops (``prob_at_index`` and ``logsumexp``
-        are detached measures).
+        float64 V). Differentiable in V through plain ops, to any order (``prob_at_index`` and
+        ``logsumexp`` are detached measures).
     """
     V = _validate.confidence_args(V)
     X = V.to(_validate.acc_dtype(V))
     D = X.shape[1]
-    lse = torch.logsumexp(X, dim=1)
-    P = torch.exp(X - lse[:, None])
+    m, finite, Z, E, s = _shifted(X)
+    P = E / s
+    # e^Z = 0 (masked, or underflowed far below the maximum) adds exactly nothing: Z·P would be
+    # −inf·0 = NaN for a masked hypothesis, or for −3e38 beside 3e38 (Z = −inf in float32)
+    ZP = torch.where(E > 0, Z, torch.zeros_like(Z)) * P
+    zrel = ZP.sum(1)
+    log_s = torch.log(s[:, 0])
+    m = m[:, 0]
+    finite = finite[:, 0]
+    nan = torch.full_like(log_s, float("nan"))
+    lse = torch.where(finite, m + log_s, torch.where(m == float("-inf"), m, nan))
     d = torch.arange(D, dtype=X.dtype, device=X.device).view(1, D, 1, 1)
-    index = (d * P).sum(1)
-    expectation = (_masked(X) * P).sum(1)
+    index = torch.where(finite, (d * P).sum(1), nan)
+    expectation = torch.where(finite, m + zrel, nan)
     confidence = torch.sigmoid(lambda_v * expectation)
-    entropy = lse - expectation
-    prob = prob_at(P.detach(), index)
+    entropy = torch.where(finite, log_s - zrel, nan)
+    prob = prob_at(P.detach(), index.detach())
     return SoftArgmaxOutput(index, expectation, confidence, entropy, prob, lse.detach())
 
 
@@ -63,7 +100,8 @@ def softargmax_confidence_backward(V: torch.Tensor, index: torch.Tensor, expecta
                                    confidence: torch.Tensor, logsumexp: torch.Tensor, g_index, g_expectation,
                                    g_confidence, g_entropy, lambda_v: float) -> torch.Tensor:
     """SPEC §2.2 backward: ``∂L/∂V_k = P_k·[g_d(k − d̂) + g_v(1 + V_k − v̂) − g_h(V_k − v̂)]``
-    with the confidence's share folded in, ``g_v += λ_v·ĉ(1−ĉ)·g_c``.
+    with the confidence's share folded in, ``g_v += λ_v·ĉ(1−ĉ)·g_c``, and ``P_k = exp(V_k − ℓ)``
+    from the saved ℓ. A pixel whose ℓ is −inf (all masked) or NaN gets NaN.
 
     V ``(B, D, H, W)``; saved d̂, v̂, ĉ, ℓ and the incoming gradients ``(B, H, W)`` (a gradient may
     be None: that output took no part in the loss). Returns dV ``(B, D, H, W)`` in V's dtype.

@@ -6,6 +6,9 @@ import torch
 
 import fastsweep as fs
 from conftest import max_err, requires_triton, tolerance_check
+from fastsweep.testing import (confidence_cases, confidence_check, confidence_dV_scale, confidence_forward_reports,
+                               masked_prefixes)
+from fastsweep.types import SoftArgmaxOutput
 
 NAMES = ("index", "expectation", "confidence", "entropy", "prob_at_index", "logsumexp")
 
@@ -30,40 +33,102 @@ def long_way(V, lam):
     return index, expectation, confidence, entropy, prob, lse
 
 
-def awkward_V(shape, dtype=torch.float64, seed=0):
+def ordinary_V(shape, dtype=torch.float64, seed=0):
+    """Responses of the size a network gives, with some masked (−inf) hypotheses."""
     g = torch.Generator().manual_seed(seed)
     V = torch.randn(shape, generator=g, dtype=torch.float64) * 3
     B, D, H, W = shape
     if D > 2:
-        V[0, 1, 0, :] = -math.inf  # masked hypotheses
+        V[0, 1, 0, :] = -math.inf
         V[:, ::3, -1, -1] = -math.inf
-        V[-1, :, 0, -1] = 1e4  # huge logits: a flat maximum
-        V[-1, D // 2, 0, 0] = 1e4
-        V[-1, :, -1, 0] = -1e4
+    return V.to(dtype)
+
+
+def extreme_V(shape, dtype=torch.float64, seed=0):
+    """Pixels of their own (kept apart from the ordinary ones, so that the tolerance rule stays
+    sharp there): flat ±1e4 maxima, a 1e4 spike, a 1e4 offset, an all-masked pixel."""
+    g = torch.Generator().manual_seed(seed)
+    V = torch.randn(shape, generator=g, dtype=torch.float64) * 3
+    B, D, H, W = shape
+    V[-1, :, 0, -1] = 1e4  # a flat maximum
+    V[-1, D // 2, 0, 0] = 1e4  # one hypothesis far above the rest
+    V[-1, :, -1, 0] = -1e4
+    V[0, :, -1, -1] += 1e4
+    if H * W > 4:
+        V[0, :, 0, 1] = -math.inf  # no distribution: NaN, ℓ = −inf
     return V.to(dtype)
 
 
 @pytest.mark.parametrize("shape", [(2, 7, 3, 5), (1, 1, 2, 3), (3, 20, 1, 4)])
-def test_reference_equals_definitions(shape):
-    V = awkward_V(shape)
+@pytest.mark.parametrize("make", [ordinary_V, extreme_V])
+def test_reference_equals_definitions(shape, make):
+    V = make(shape)
     out = fs.reference.softargmax_confidence(V, 0.5)
-    # ĥ = ℓ − v̂ cancels two numbers of the logits' size (1e4): float64 rounding at that scale
-    atol = 1e-12 * float(V[V.isfinite()].abs().max())
+    live = V.amax(1) > -math.inf
     for name, a, b in zip(NAMES, out, long_way(V, 0.5)):
-        assert torch.isfinite(a).all(), name
-        assert torch.allclose(a, b, rtol=1e-10, atol=max(atol, 1e-12)), name
+        assert torch.isfinite(a[live]).all(), name
+        # expectation and ℓ carry the logits' size (1e4): float64 rounding at that scale
+        atol = 1e-12 * (1e4 if name in ("expectation", "logsumexp") and make is extreme_V else 1.0)
+        assert torch.allclose(a[live], b[live], rtol=1e-10, atol=atol), name
 
 
 def test_all_masked_pixel_is_nan():
     V = torch.randn(1, 4, 2, 2)
     V[0, :, 1, 1] = -math.inf
-    for o in fs.reference.softargmax_confidence(V):
-        assert torch.isnan(o[0, 1, 1]) or torch.isinf(o[0, 1, 1])
+    out = fs.reference.softargmax_confidence(V)
+    for name, o in zip(NAMES, out):
+        assert (o[0, 1, 1] == -math.inf) if name == "logsumexp" else torch.isnan(o[0, 1, 1]), name
         assert torch.isfinite(o[0, 0, 0])
 
 
+@pytest.mark.parametrize("offset", [100.0, 1e3, 1e4, 1e6])
+def test_reference_is_shift_invariant(offset):
+    """The float32 reference works with V − max: a common offset costs nothing but the rounding
+    of the input itself (it cost the entropy 4.9 at 1e4 when it summed V·P directly)."""
+    V = torch.randn(2, 17, 3, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 2
+    X = (V + offset).float()  # the float32 input; both references see exactly it
+    r32 = fs.reference.softargmax_confidence(X, 0.5)
+    r64 = fs.reference.softargmax_confidence(X.double(), 0.5)
+    r0 = fs.reference.softargmax_confidence(X.double() - offset, 0.5)  # the same logits, no offset
+    ulp = 2.0 ** -23
+    for name in ("index", "entropy", "prob_at_index"):
+        a, b = getattr(r32, name).double(), getattr(r64, name)
+        # p̂ moves with d̂ (slope up to 1): d̂'s scale, 17
+        scale = 17 if name == "prob_at_index" else b.abs().clamp(min=1)
+        assert ((a - b).abs() < 8 * ulp * scale).all(), name
+        assert torch.allclose(b, getattr(r0, name), atol=1e-9), name  # invariant in float64
+    P32, P64 = fs.reference.confidence.probabilities(X), fs.reference.confidence.probabilities(X.double())
+    assert ((P32 - P64).abs() <= 8 * ulp * P64).all()  # every P_d to its own few ulps
+    for name in ("expectation", "logsumexp"):  # these carry the offset: a few units of ulp(offset)
+        a, b = getattr(r32, name).double(), getattr(r64, name)
+        assert (a - b).abs().max() <= 2 * ulp * (offset + 20), name
+
+
+def test_reference_conventions_for_nonfinite_and_huge_logits():
+    """+inf or NaN response: every output NaN (as torch.softmax gives NaN there); ±3e38 in one
+    pixel: finite, and equal to the float64 answer."""
+    V = torch.randn(1, 6, 1, 5, dtype=torch.float64)
+    V[0, 2, 0, 0] = math.inf
+    V[0, 0, 0, 1], V[0, 5, 0, 1] = -math.inf, math.inf
+    V[0, 3, 0, 2] = math.nan
+    V[0, :3, 0, 3], V[0, 3:, 0, 3] = -3e38, 3e38
+    for dtype in (torch.float32, torch.bfloat16, torch.float64):
+        out = fs.reference.softargmax_confidence(V.to(dtype), 0.5)
+        for name, o in zip(NAMES, out):
+            assert torch.isnan(o[0, 0, :3]).all(), name
+            assert torch.isfinite(o[0, 0, 3:]).all(), name
+        P = fs.reference.confidence.probabilities(V.to(dtype))
+        assert torch.allclose(out.index[0, 0, 3], torch.tensor(4.0, dtype=out.index.dtype))  # 3:6, uniform
+        assert torch.isnan(P[..., :3]).all() and torch.allclose(P[0, 3:, 0, 3].double(), torch.full((3,), 1 / 3.0,
+                                                                                                   dtype=torch.float64))
+        gs = [torch.ones(1, 1, 5, dtype=out.index.dtype)] * 4
+        dV = fs.reference.softargmax_confidence_backward(V.to(dtype), out.index, out.expectation, out.confidence,
+                                                         out.logsumexp, *gs, 0.5)
+        assert torch.isnan(dV[..., :3]).all() and torch.isfinite(dV[..., 3:]).all()
+
+
 def test_reference_gradcheck_and_spec_backward():
-    V = awkward_V((2, 6, 3, 4), seed=1).clamp(-30, 30).requires_grad_()
+    V = extreme_V((2, 6, 3, 4), seed=1).clamp(-30, 30).requires_grad_()
     V.data[0, 1, 0, :] = -math.inf
 
     def f(x):
@@ -108,12 +173,28 @@ def test_registered_op_gradcheck_opcheck_compile():
     assert torch.allclose(l1, l2) and torch.allclose(g1, g2, atol=1e-5)
 
 
+def test_compiled_backward_is_the_backward_op():
+    """The differentiable fallback (create_graph=True) must not leak into ordinary training:
+    AOTAutograd traces the backward without create_graph, so it records the backward op."""
+    from functorch.compile import aot_function
+
+    graphs = []
+
+    def keep(gm, _):
+        graphs.append(gm.code)
+        return gm
+
+    f = aot_function(lambda x: fs.softargmax_confidence(x, 0.5).entropy, fw_compiler=keep, bw_compiler=keep)
+    f(torch.randn(1, 5, 2, 3, requires_grad=True)).sum().backward()
+    assert "softargmax_confidence_backward" in graphs[-1] and "logsumexp" not in graphs[-1]
+
+
 @pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
 def test_eager_path_equals_registered_op(backend, monkeypatch):
     """Plain eager calls skip torch.library's dispatch (host time); they must compute exactly
     what the registered op computes, forward and backward, absent gradients included."""
     monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
-    V = awkward_V((2, 13, 3, 5), torch.float32).to(device())
+    V = extreme_V((2, 13, 3, 5), torch.float32).to(device())
     gs = [torch.randn(2, 3, 5, device=device()) for _ in range(4)]
     results = []
     for call in (lambda x: fs.softargmax_confidence(x, 0.5), lambda x: torch.ops.fastsweep.softargmax_confidence(x, 0.5)):
@@ -126,12 +207,38 @@ def test_eager_path_equals_registered_op(backend, monkeypatch):
         assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), name
 
 
-def test_eager_path_refuses_double_backward():
-    x = torch.randn(1, 4, 2, 3, dtype=torch.float64, requires_grad=True)
-    o = fs.softargmax_confidence(x, 0.5)
-    (g,) = torch.autograd.grad(o.index.sum(), x, create_graph=True)
-    with pytest.raises(RuntimeError):
-        torch.autograd.grad(g.sum(), x)
+def _penalty_grad(call, V, parameter=False):
+    """The issue's case: a penalty on the gradient (create_graph=True), then its gradient."""
+    x = torch.nn.Parameter(V.clone()) if parameter else V.clone().requires_grad_()
+    o = call(x)
+    (g,) = torch.autograd.grad(o.index.sum() + 0.5 * o.confidence.sum(), x, create_graph=True)
+    return torch.autograd.grad(o.entropy.sum() + (g ** 2).sum(), x)[0]
+
+
+PATHS = {
+    "eager": lambda x: fs.softargmax_confidence(x, 0.5),
+    "registered op": lambda x: SoftArgmaxOutput(*torch.ops.fastsweep.softargmax_confidence(x, 0.5)),
+    # a Parameter is not a plain tensor: the public function hands it to the registered op
+    "parameter": lambda x: fs.softargmax_confidence(x, 0.5),
+}
+
+
+@pytest.mark.parametrize("path", list(PATHS))
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
+def test_double_backward_is_correct_on_every_path(path, backend, monkeypatch):
+    """Under create_graph=True the backward is autograd through the reference, recomputed from
+    V, on both paths: the gradient penalty's share is there (it vanished on the eager path, 0.088
+    against 0.52, and the registered op raised)."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    dtype = torch.float64 if backend == "reference" else torch.float32
+    V = torch.randn(1, 6, 2, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1)).to(dtype)
+    truth = _penalty_grad(lambda x: fs.reference.softargmax_confidence(x, 0.5), V.double())
+    got = _penalty_grad(PATHS[path], V, parameter=path == "parameter")
+    assert got.dtype == dtype
+    X = V.double().clone().requires_grad_()
+    (without_penalty,) = torch.autograd.grad(fs.reference.softargmax_confidence(X, 0.5).entropy.sum(), X)
+    assert (truth - without_penalty).abs().max() > 0.1  # the penalty matters here
+    assert torch.allclose(got.double(), truth, atol=1e-10 if dtype == torch.float64 else 2e-5)
 
 
 def test_tracing_sees_the_registered_op():
@@ -158,6 +265,39 @@ def test_bad_inputs():
             del os.environ["FASTSWEEP_BACKEND"]
 
 
+@requires_triton
+def test_batch_is_folded_into_the_grid_x_axis():
+    """B > 65535 (the y axis' limit) runs: the batch is folded into x; past x's 2^31 − 1 the
+    launcher says so before any launch."""
+    from fastsweep.kernels import confidence as K
+
+    assert K._grid(1, 70000)({"BLOCK_P": 16}) == (70000,)
+    assert K._grid(33, 3)({"BLOCK_P": 16}) == (9,)
+    with pytest.raises(ValueError, match=r"V: batch 3000000 × 20000 pixels .* split the batch"):
+        K._grid(20000, 3_000_000)({"BLOCK_P": 16})
+    # the program → (batch, tile) split, where tiles per image do not divide the programs evenly
+    V = ordinary_V((5, 3, 3, 7), torch.float32)
+    with K._fwd.forcing({"BLOCK_P": 8, "BLOCK_D": 4}):
+        out = K.softargmax_confidence_forward(V, 0.5)
+    ref = fs.reference.softargmax_confidence(V, 0.5)
+    assert torch.allclose(out[0], ref.index, atol=1e-5, equal_nan=True)
+
+
+@requires_triton
+def test_tile_key_tells_layouts_apart(monkeypatch):
+    """Contiguous V and channels-last V (D innermost) are different problems for the tuner."""
+    from fastsweep.kernels import confidence as K
+
+    keys = []
+    real = K._fwd.__call__
+
+    monkeypatch.setattr(type(K._fwd), "__call__", lambda self, key, *a: keys.append(key) or real(key, *a))
+    V = torch.randn(1, 6, 3, 4)
+    K.softargmax_confidence_forward(V, 0.5)
+    K.softargmax_confidence_forward(make_layout(V, "channels_last"), 0.5)
+    assert keys[0] != keys[1] and "d_inner" in keys[1] and "w_inner" in keys[0]
+
+
 # ---- the Triton kernel, under the interpreter on CPU (or on CUDA where there is one) ------------
 
 DTYPES = [torch.float32, torch.float16, torch.bfloat16]
@@ -181,32 +321,134 @@ def make_layout(V, layout):
     raise ValueError(layout)
 
 
+def check_kernels(V, lam=0.5, seed=0):
+    """Forward outputs, then dV twice: end to end (each backward on its own forward's maps, judged
+    at the magnitudes those float32 maps carry) and given one set of saved maps (strict)."""
+    from fastsweep.kernels import confidence as K
+
+    shape = V.shape
+    out = K.softargmax_confidence_forward(V, lam)
+    for name, a in zip(NAMES, out):
+        assert a.dtype == torch.float32 and a.shape == (shape[0], *shape[2:]), name
+    for name, rep in confidence_forward_reports(out, V, lam).items():
+        assert rep["ok"], (name, rep)
+    g = torch.Generator().manual_seed(seed)
+    gs = [torch.randn(shape[0], *shape[2:], generator=g).to(V.device) for _ in range(4)]
+    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *gs, lam)
+    assert dV.dtype == V.dtype and dV.shape == V.shape
+    ref = fs.reference.softargmax_confidence(V, lam)
+    ref64 = fs.reference.softargmax_confidence(V.double(), lam)
+    dref = fs.reference.softargmax_confidence_backward(V, ref.index, ref.expectation, ref.confidence,
+                                                      ref.logsumexp, *gs, lam)
+    d64 = fs.reference.softargmax_confidence_backward(V.double(), ref64.index, ref64.expectation, ref64.confidence,
+                                                     ref64.logsumexp, *[x.double() for x in gs], lam)
+    tolerance_check("dV", dV, dref, d64, dims=(1,), scale=confidence_dV_scale(V, ref64, gs, lam))
+    if V.is_contiguous():  # the arithmetic does not depend on the layout, the addressing is checked above
+        rep = confidence_check(V, lam, seed)["dV"]
+        assert rep["ok"], rep
+    return out, dV
+
+
 @requires_triton
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("shape", SHAPES)
 @pytest.mark.parametrize("layout", ["contiguous", "channels_last", "sliced"])
 def test_triton_forward_backward_match_reference(dtype, shape, layout, nan_scratch):
-    from fastsweep.kernels import confidence as K
-
-    V = make_layout(awkward_V(shape, dtype, seed=zlib.crc32(repr((shape, layout)).encode())).to(device()), layout)
+    V = make_layout(ordinary_V(shape, dtype, seed=zlib.crc32(repr((shape, layout)).encode())).to(device()), layout)
     B, D, H, W = shape
     assert layout == "contiguous" or not V.is_contiguous() or D == 1 or H * W == 1 or W == 1
-    lam = 0.5
-    out = K.softargmax_confidence_forward(V, lam)
-    ref_same = fs.reference.softargmax_confidence(V, lam)
-    ref64 = fs.reference.softargmax_confidence(V.double(), lam)
-    for name, a, r, r64 in zip(NAMES, out, ref_same, ref64):
-        assert a.dtype == torch.float32 and a.shape == r64.shape
-        assert not torch.isnan(a).any() or torch.isnan(r64).any(), f"{name}: unwritten (NaN) element"
-        tolerance_check(name, a, r, r64)
-    g = [torch.randn(shape[0], shape[2], shape[3], device=V.device) for _ in range(4)]
-    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *g, lam)
-    assert dV.dtype == dtype and dV.shape == V.shape and not torch.isnan(dV).any()
-    dref = fs.reference.softargmax_confidence_backward(V, ref_same.index, ref_same.expectation, ref_same.confidence,
-                                                      ref_same.logsumexp, *g, lam)
-    d64 = fs.reference.softargmax_confidence_backward(V.double(), ref64.index, ref64.expectation, ref64.confidence,
-                                                     ref64.logsumexp, *[x.double() for x in g], lam)
-    tolerance_check("dV", dV, dref, d64)
+    out, dV = check_kernels(V)
+    assert not any(torch.isnan(o).any() for o in out) and not torch.isnan(dV).any()  # nothing unwritten
+
+
+@requires_triton
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("shape", [(2, 13, 5, 7), (1, 48, 4, 6)])
+@pytest.mark.parametrize("layout", ["contiguous", "channels_last"])
+def test_triton_extreme_pixels_match_reference(dtype, shape, layout, nan_scratch):
+    V = make_layout(extreme_V(shape, dtype, seed=zlib.crc32(repr((shape, layout)).encode())).to(device()), layout)
+    out, dV = check_kernels(V)
+    live = V.amax(1) > -math.inf
+    assert torch.isfinite(out[0][live]).all() and torch.isnan(out[0][~live]).all()
+
+
+INTERPRET_TILES = [{"BLOCK_P": 8, "BLOCK_D": 4}, {"BLOCK_P": 16, "BLOCK_D": 8}, {"BLOCK_P": 4, "BLOCK_D": 16}]
+
+
+@requires_triton
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("case", ["masked_prefix", "extreme_jumps", "nonfinite", "large"])
+def test_triton_adversarial_cases_every_tile(case, dtype):
+    """Issue 12's adversarial inputs (fastsweep.testing.confidence_cases), with each of several
+    tiles forced, so that prefixes and jumps fall on both sides of every chunk boundary: a
+    masked prefix leaves no trace (defect 1: NaN once BLOCK_D hypotheses were masked); ±big
+    jumps between chunks stay finite and +inf/NaN responses give NaN as the reference does
+    (defect 5); dV at |V| up to 1e8 is as exact as the reference's (defect 4)."""
+    from fastsweep.kernels import confidence as K
+
+    V = confidence_cases(37, [t["BLOCK_D"] for t in INTERPRET_TILES], dtype)[case].to(device())
+    for tile in INTERPRET_TILES:
+        with K._fwd.forcing(tile), K._bwd.forcing(tile):
+            reps = confidence_check(V)
+        bad = {k: r for k, r in reps.items() if not r["ok"]}
+        assert not bad, (tile, bad)
+
+
+@requires_triton
+def test_triton_masked_prefix_is_finite_and_exact():
+    """Defect 1 as the issue found it: 20 hypotheses at about −120, the first 8 masked."""
+    from fastsweep.kernels import confidence as K
+
+    V = torch.randn(1, 20, 1, 3, generator=torch.Generator().manual_seed(0)) - 120
+    V[:, :8] = -math.inf
+    out = K.softargmax_confidence_forward(V.to(device()), 0.5)
+    ref64 = fs.reference.softargmax_confidence(V.double(), 0.5)
+    assert torch.isfinite(out[0]).all()
+    assert torch.allclose(out[0].cpu().double(), ref64.index, atol=1e-4)
+    assert masked_prefixes(20, [8]) == [1, 7, 8, 9, 15, 16, 17, 19]
+
+
+@requires_triton
+def test_triton_backward_at_large_V_is_relative():
+    """Defect 4: one logit at 1e4 (error 1.6e-3 before), 1e8 (15.7 on gradients of 1.3), given
+    the same saved maps as the references; bfloat16 ±3e38 gives finite dV (NaN before)."""
+    from fastsweep.kernels import confidence as K
+
+    for big in (1e4, 1e8):
+        V = torch.randn(1, 24, 3, 5, generator=torch.Generator().manual_seed(2))
+        V[0, 5, 1, 2], V[0, 6, 1, 2] = big, big - 1.5
+        rep = confidence_check(V.to(device()))["dV"]
+        assert rep["ok"] and rep["max_err"] < 1e-5, rep
+    V = torch.randn(1, 12, 2, 3).to(torch.bfloat16)
+    V[0, :6, 0, 0], V[0, 6:, 0, 0] = -3e38, 3e38
+    V[0, 3, 1, 1], V[0, 4, 1, 1] = 3e38, -3e38
+    V = V.to(device())
+    out = K.softargmax_confidence_forward(V, 0.5)
+    gs = [torch.full((1, 2, 3), x, device=V.device) for x in (0.7, 2.0, 0.3, -1.0)]
+    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *gs, 0.5)
+    assert torch.isfinite(dV).all()
+    ref = fs.reference.softargmax_confidence(V, 0.5)
+    dref = fs.reference.softargmax_confidence_backward(V, ref.index, ref.expectation, ref.confidence, ref.logsumexp,
+                                                      *gs, 0.5)
+    assert torch.allclose(dV.float(), dref.float(), rtol=2 ** -7, atol=1e-6)  # a bfloat16 unit
+
+
+@requires_triton
+def test_triton_plus_inf_gives_nan_like_the_reference(nan_scratch):
+    """Defect 5: +inf gave NaN ℓ and NaN dV in the kernel, +inf and finite dV in the reference.
+    Now both: the pixel's six outputs and dV NaN; the other pixels untouched."""
+    from fastsweep.kernels import confidence as K
+
+    V = torch.randn(1, 12, 2, 3, device=device())
+    V[0, 3, 0, 0] = math.inf
+    out = K.softargmax_confidence_forward(V, 0.5)
+    ref = fs.reference.softargmax_confidence(V, 0.5)
+    gs = [torch.randn(1, 2, 3, device=V.device) for _ in range(4)]
+    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *gs, 0.5)
+    for name, a, r in zip(NAMES, out, ref):
+        assert torch.isnan(a[0, 0, 0]) and torch.isnan(r[0, 0, 0]), name
+        assert torch.isfinite(a.flatten()[1:]).all(), name
+    assert torch.isnan(dV[0, :, 0, 0]).all() and torch.isfinite(dV.flatten(2)[..., 1:]).all()
 
 
 @requires_triton
@@ -215,7 +457,7 @@ def test_triton_backward_skips_missing_gradients(present, nan_scratch):
     """A None gradient is not read (its output took no part in the loss) and counts as zero."""
     from fastsweep.kernels import confidence as K
 
-    V = awkward_V((2, 13, 5, 7), torch.float32, seed=7).to(device())
+    V = ordinary_V((2, 13, 5, 7), torch.float32, seed=7).to(device())
     out = K.softargmax_confidence_forward(V, 0.5)
     g = [torch.randn(2, 5, 7, device=V.device) if p else None for p in present]
     dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *g, 0.5)
@@ -226,7 +468,7 @@ def test_triton_backward_skips_missing_gradients(present, nan_scratch):
     ref = fs.reference.softargmax_confidence(V, 0.5)
     dref = fs.reference.softargmax_confidence_backward(V, ref.index, ref.expectation, ref.confidence, ref.logsumexp,
                                                       *g, 0.5)
-    tolerance_check("dV", dV, dref, d64)
+    tolerance_check("dV", dV, dref, d64, dims=(1,), scale=confidence_dV_scale(V, ref64, g))
 
 
 @requires_triton
@@ -239,6 +481,7 @@ def test_triton_all_masked_pixel_gives_nan(nan_scratch):
     ref = fs.reference.softargmax_confidence(V, 0.5)
     for name, a, r in zip(NAMES, out, ref):
         assert max_err(a, r) < 1e-5, name
+    assert out[5][0, 1, 2] == -math.inf and torch.isnan(out[0][0, 1, 2])
 
 
 @requires_triton
@@ -263,11 +506,39 @@ def test_backend_switch_runs_triton_through_the_op(monkeypatch):
     assert torch.allclose(o.index, o2.index, atol=1e-5) and torch.allclose(V.grad, V2.grad, atol=1e-5)
 
 
+@requires_triton
+def test_triton_gradcheck_float32(monkeypatch):
+    """The float64 gradcheck's twin through the Triton backend: float32 finite differences of the
+    kernel's own forward against its backward (float32 needs eps 1e-2 and a 1e-2 tolerance)."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    V = torch.randn(1, 5, 2, 3, generator=torch.Generator().manual_seed(4)).to(device()).requires_grad_()
+
+    def f(x):
+        o = fs.softargmax_confidence(x, 0.5)
+        return o.index, o.expectation, o.confidence, o.entropy
+
+    assert torch.autograd.gradcheck(f, (V,), eps=1e-2, atol=1e-2, rtol=1e-2)
+
+
 @pytest.mark.parametrize("which", ["index", "confidence", "entropy"])
-def test_backward_with_unused_outputs(which):
-    """Outputs that take no part in the loss send no gradient (None), not zeros."""
-    V = torch.randn(2, 5, 3, 4, dtype=torch.float64, requires_grad=True)
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
+def test_backward_with_unused_outputs(which, backend, monkeypatch):
+    """Outputs that take no part in the loss send no gradient (None), not zeros: in float64
+    through the reference, in float32 through the kernels."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    dtype = torch.float64 if backend == "reference" else torch.float32
+    V = torch.randn(2, 5, 3, 4, dtype=dtype, device=device(), requires_grad=True)
     getattr(fs.softargmax_confidence(V, 0.5), which).sum().backward()
-    V2 = V.detach().clone().requires_grad_()
-    getattr(fs.reference.softargmax_confidence(V2, 0.5), which).sum().backward()
-    assert torch.allclose(V.grad, V2.grad, atol=1e-12)
+    grads = {}
+    for dt in (dtype, torch.float64):
+        X = V.detach().to(dt).requires_grad_()
+        getattr(fs.reference.softargmax_confidence(X, 0.5), which).sum().backward()
+        grads[dt] = X.grad
+    if dtype == torch.float64:
+        assert torch.allclose(V.grad, grads[dtype], atol=1e-12)
+    else:
+        ones = torch.ones(2, 3, 4, device=V.device)
+        g = [ones if n == which else None for n in ("index", "expectation", "confidence", "entropy")]
+        ref64 = fs.reference.softargmax_confidence(V.detach().double(), 0.5)
+        tolerance_check("dV", V.grad, grads[dtype], grads[torch.float64], dims=(1,),
+                        scale=confidence_dV_scale(V.detach(), ref64, g))

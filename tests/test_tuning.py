@@ -61,7 +61,7 @@ def grid(cfg):
 def test_chooses_the_fastest_once_per_key(make):
     t, k, timed = make()
     t(("key", 1), grid, (1, 2), {"FLAT": True})
-    assert t.cache[("key", 1)] == TILES[2]
+    assert t.cache[(-1, ("key", 1))] == TILES[2]  # no tensor among the arguments: device −1
     assert k.launches[-1] == ((1000 // 128, 3), (1, 2), {"FLAT": True, **TILES[2]})  # the real launch
     n = len(k.launches)
     t(("key", 1), grid, (5, 6), {"FLAT": True})
@@ -73,7 +73,7 @@ def test_chooses_the_fastest_once_per_key(make):
 def test_skips_tiles_that_do_not_fit(make):
     t, k, _ = make(too_big={128})
     t("k", grid, (), {})
-    assert t.cache["k"] == TILES[1]
+    assert t.cache[(-1, "k")] == TILES[1]
     t2, _, _ = make(too_big={32, 64, 128})
     with pytest.raises(RuntimeError, match="fake_kernel: no candidate tile fits"):
         t2("k", grid, (), {})
@@ -86,7 +86,7 @@ def test_no_timing_inside_a_graph_capture(make, monkeypatch):
     monkeypatch.setattr(torch.cuda, "is_current_stream_capturing", lambda: True)
     t, k, timed = make()
     t("k", grid, (), {})
-    assert timed == [] and "k" not in t.cache and k.launches[-1][2] == TILES[0]
+    assert timed == [] and t.cache == {} and k.launches[-1][2] == TILES[0]
 
 
 def test_interpreter_launches_its_fixed_tile(make, monkeypatch):
@@ -94,3 +94,33 @@ def test_interpreter_launches_its_fixed_tile(make, monkeypatch):
     monkeypatch.setattr(_tuning, "INTERPRET", True)
     t("k", grid, (7,), {"A": 1})
     assert k.launches == [((1000 // 16, 3), (7,), {"A": 1, "BLOCK_P": 16, "num_warps": 1})] and t.cache == {}
+
+
+def test_the_device_is_part_of_the_key(make, monkeypatch):
+    """Two cards in one process each get their own choice: the key gains the device of the first
+    tensor argument, inside Tuned, for every kernel that uses it."""
+    import torch
+
+    t, k, timed = make()
+    a = torch.zeros(1)
+    t("k", grid, (a, 3), {})
+    assert list(t.cache) == [(-1, "k")] and len(timed) == 3
+    monkeypatch.setattr(torch.Tensor, "get_device", lambda self: 1)  # as if on cuda:1
+    t("k", grid, (a, 3), {})
+    assert set(t.cache) == {(-1, "k"), (1, "k")} and len(timed) == 6
+    t("k", grid, (a, 3), {})
+    assert len(timed) == 6
+
+
+def test_forcing_launches_the_given_tile_anywhere(make, monkeypatch):
+    t, k, timed = make()
+    with t.forcing(TILES[0]):
+        t("k", grid, (), {"A": 1})
+        assert k.launches[-1] == ((1000 // 64, 3), (), {"A": 1, **TILES[0]})
+    assert timed == [] and t.cache == {}  # nothing timed or remembered while forced
+    monkeypatch.setattr(_tuning, "INTERPRET", True)
+    with t.forcing({"BLOCK_P": 8, "num_warps": 1}):
+        t("k", grid, (), {})
+    assert k.launches[-1][2]["BLOCK_P"] == 8
+    t("k", grid, (), {})
+    assert k.launches[-1][2]["BLOCK_P"] == 16  # back to the interpreter's tile

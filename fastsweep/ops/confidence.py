@@ -6,7 +6,6 @@ from typing import Optional
 
 import torch
 from torch import Tensor
-from torch.autograd.function import once_differentiable
 
 from fastsweep import _backend, _validate
 from fastsweep.reference import confidence as _ref
@@ -76,11 +75,26 @@ def _setup_context(ctx, inputs, output):
     ctx.set_materialize_grads(False)
 
 
+def _differentiable_backward(V: Tensor, grads, lambda_v: float) -> Tensor:
+    """dV as a function of V and the incoming gradients, differentiable again: autograd through
+    the pure-PyTorch reference, recomputed from V. Taken under ``create_graph=True`` only (grad
+    penalties, double backward): the kernels' backward is a formula with nothing to differentiate."""
+    with torch.enable_grad():
+        out = _ref.softargmax_confidence(V, lambda_v)
+        used = [(o, g) for o, g in zip(out[:4], grads) if g is not None]
+        (dV,) = torch.autograd.grad([o for o, _ in used], V, [g for _, g in used], create_graph=True)
+    return dV
+
+
 def _backward_from_ctx(ctx, grads, backward):
     g_index, g_expectation, g_confidence, g_entropy = grads[:4]
     if g_index is None and g_expectation is None and g_confidence is None and g_entropy is None:
         return None, None
     V, index, expectation, confidence, lse = ctx.saved_tensors
+    if torch.is_grad_enabled():
+        # create_graph=True: the caller will differentiate dV (w.r.t. V or the gradients), which
+        # the kernels' backward cannot give; the reference's autograd can, correctly
+        return _differentiable_backward(V, grads[:4], ctx.lambda_v), None
     # the backward folds g_c into g_v (the confidence enters only through v̂, SPEC §2.2) and
     # skips the gradients that are None, in one launch
     dV = backward(V, index, expectation, confidence, lse, g_index, g_expectation, g_confidence, g_entropy,
@@ -111,8 +125,9 @@ class _Eager(torch.autograd.Function):
         return out
 
     @staticmethod
-    @once_differentiable  # like the registered backward op: a second derivative is an error, not zeros
     def backward(ctx, *grads):
+        # no once_differentiable: it silently dropped the gradient of a gradient penalty; under
+        # create_graph=True _backward_from_ctx takes the differentiable path, as the op does
         return _backward_from_ctx(ctx, grads, _backward)
 
 
