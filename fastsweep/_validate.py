@@ -101,6 +101,8 @@ def resample_args(volumes, index, reductions=None) -> tuple[list[torch.Tensor], 
             raise ValueError(f"volumes[{i}]: expected shape (B={B}, C, D, H/r, W/r), got {_shape(v)}")
         if v.dtype != volumes[0].dtype:
             raise ValueError(f"volumes[{i}]: expected dtype {volumes[0].dtype} like volumes[0], got {v.dtype}")
+        if v.shape[2] < 1:
+            raise ValueError(f"volumes[{i}]: expected at least one depth (B, C, D >= 1, H/r, W/r), got {_shape(v)}")
         Hi, Wi = v.shape[3], v.shape[4]
         if reductions is not None:
             r = int(reductions[i])

@@ -16,7 +16,8 @@ from fastsweep import _validate
 def _axis_taps(coord: torch.Tensor, n: int, wrap: bool):
     """Two taps along one axis: (i0, i1, t, inside) with ``coord = i0 + t``.
 
-    ``inside`` is where the coordinate was not clamped (its derivative passes).
+    ``inside`` is where the coordinate was not clamped (its derivative passes). A NaN coordinate
+    gets taps 0, 1 and t = NaN: its samples are NaN.
     """
     if wrap:
         c = torch.remainder(coord, n)
@@ -24,7 +25,7 @@ def _axis_taps(coord: torch.Tensor, n: int, wrap: bool):
     else:
         c = coord.clamp(0, n - 1)
         inside = (coord >= 0) & (coord <= n - 1)
-    i0 = torch.floor(c).clamp(0, n - 1)
+    i0 = torch.floor(c).nan_to_num(0.0).clamp(0, n - 1)
     t = c - i0
     i0 = i0.long()
     i1 = (i0 + 1) % n if wrap else (i0 + 1).clamp(max=n - 1)
