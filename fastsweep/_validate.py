@@ -73,6 +73,53 @@ def sweep_args(features, grid) -> tuple[torch.Tensor, torch.Tensor]:
     return F, grid
 
 
+def sweep_out_dtype(out_dtype, features: torch.Tensor) -> torch.dtype:
+    """``out_dtype`` of :func:`fastsweep.sweep`: None -> the features' dtype."""
+    if out_dtype is None:
+        return features.dtype
+    if not isinstance(out_dtype, torch.dtype) or out_dtype not in FLOAT_DTYPES:
+        raise TypeError(f"out_dtype: expected one of float16/bfloat16/float32/float64 (or None for the features' "
+                        f"dtype {features.dtype}), got {out_dtype!r}")
+    return out_dtype
+
+
+def sweep_rig_args(features: torch.Tensor, rig, inverse_depths, size, stride, phi_max_deg):
+    """Mode (b) of the sweep: returns ``(rig, q (N,) float64, (H, W), stride, phi_max_deg)``.
+
+    The rig's cameras must be :class:`~fastsweep.OCamModel` or :class:`~fastsweep.KannalaBrandtModel`
+    (the in-kernel projection knows those two; any model works through ``fs.sweep_grid``).
+    """
+    from fastsweep.cameras import KannalaBrandtModel, OCamModel, Rig
+
+    if rig is None or inverse_depths is None or size is None:
+        raise ValueError("grid: pass a grid (K, D, H, W, 2), or rig=, inverse_depths= and size=(H, W)")
+    if not isinstance(rig, Rig):
+        raise TypeError(f"rig: expected a fastsweep.Rig, got {type(rig).__name__}")
+    K = features.shape[1]
+    if len(rig) != K:
+        raise ValueError(f"rig: expected K={K} cameras like features {_shape(features)}, got {len(rig)}")
+    for k, cam in enumerate(rig.cameras):
+        if type(cam) not in (OCamModel, KannalaBrandtModel):
+            raise TypeError(f"rig.cameras[{k}]: the in-kernel projection supports OCamModel and KannalaBrandtModel, "
+                            f"got {type(cam).__name__}; pass grid=fs.sweep_grid(rig, ...) instead")
+    q = (inverse_depths if isinstance(inverse_depths, torch.Tensor)
+         else torch.as_tensor(inverse_depths, dtype=torch.float64))
+    if q.ndim != 1 or q.shape[0] < 1 or not (q.is_floating_point() or q.dtype in (torch.int32, torch.int64)):
+        raise ValueError(f"inverse_depths: expected a (D,) tensor of inverse depths (1/m), got {_shape(q)} {q.dtype}")
+    q = q.to(torch.float64)
+    if q.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(torch.isfinite(q).all()):
+        raise ValueError(f"inverse_depths: expected finite values (0 = the sphere at infinity), got {q.tolist()}")
+    if (not isinstance(size, (tuple, list, torch.Size)) or len(size) != 2
+            or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 1 for s in size)):
+        raise ValueError(f"size: expected (H, W), two positive integers, got {size!r}")
+    if not isinstance(stride, int) or isinstance(stride, bool) or stride < 1:
+        raise ValueError(f"stride: expected a positive integer (the features' total stride), got {stride!r}")
+    phi = float(phi_max_deg)
+    if not 0.0 < phi <= 90.0:
+        raise ValueError(f"phi_max_deg: expected a half-height in (0, 90] degrees, got {phi_max_deg!r}")
+    return rig, q, (int(size[0]), int(size[1])), int(stride), phi
+
+
 def confidence_args(V) -> torch.Tensor:
     check_float("V", V, "(B, D, H, W)")
     if V.ndim != 4:

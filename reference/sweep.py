@@ -4,6 +4,11 @@
 ``[0, w−1] × [0, h−1]`` contributes zero, a NaN coordinate gives zero. This is
 ``grid_sample(padding_mode="zeros", align_corners=True)`` on ``2u/(w−1)−1, 2v/(h−1)−1``, written
 out tap by tap so that it is defined for w = 1 or h = 1 too and its backward can be stated.
+
+Mode (b), sampling where the rig's cameras see each sphere point, is defined here as mode (a) on
+the grid :func:`fastsweep.sweep_grid` computes (float64, rounded to float32). The registered op
+takes the rig *packed* into a small float64 tensor (:func:`pack_rig`, one row per camera; the
+kernels read the same rows), so this module also states that format and its inverse.
 """
 
 from __future__ import annotations
@@ -20,8 +25,10 @@ def bilinear_taps(grid: torch.Tensor, h: int, w: int):
         grid: ``(..., 2)`` feature-pixel coordinates ``(u, v)``, NaN = invalid.
 
     Returns:
-        four ``(flat_index, weight)`` pairs, each ``(...)``: ``int64`` index ``v·w + u`` into the
-        flattened map (clamped into range) and the weight (0 for a tap outside the map).
+        four ``(flat_index, weight, inside)`` triples, each ``(...)``, in the order
+        ``(u0, v0), (u0+1, v0), (u0, v0+1), (u0+1, v0+1)``: ``int64`` index ``v·w + u`` into the
+        flattened map (clamped into range), the weight in the grid's computation dtype (0 for a
+        tap outside the map) and whether the tap lies inside the map.
     """
     g = grid.to(_validate.acc_dtype(grid))
     u, v = g.unbind(-1)
@@ -38,14 +45,16 @@ def bilinear_taps(grid: torch.Tensor, h: int, w: int):
             ui, vi = u0 + du, v0 + dv
             inside = (ui >= 0) & (ui <= w - 1) & (vi >= 0) & (vi <= h - 1)
             idx = (vi.clamp(0, h - 1) * w + ui.clamp(0, w - 1)).long()
-            taps.append((idx, torch.where(inside, wu * wv, torch.zeros_like(wu))))
+            taps.append((idx, torch.where(inside, wu * wv, torch.zeros_like(wu)), inside))
     return taps
 
 
-def sweep_forward(features: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) -> torch.Tensor:
     """features ``(B, K, C, h, w)``, grid ``(G, K, D, H, W, 2)`` (G ∈ {1, B}) -> ``(B, K·C, D, H, W)``.
 
-    Accumulates in float32 (float64 for float64 features); returns the features' dtype.
+    Accumulates in float32 (float64 for float64 features); returns ``out_dtype`` (default the
+    features' dtype). A tap outside the map adds an exact zero, whatever the feature value
+    beside it (an inf there does not turn into NaN).
     """
     B, K, C, h, w = features.shape
     G, _, D, H, W, _ = grid.shape
@@ -53,15 +62,17 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
     out = features.new_zeros((B, K, C, D * H * W), dtype=acc)
     for k in range(K):
         fk = features[:, k].reshape(B, C, h * w).to(acc)
-        for idx, wgt in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
+        for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
-            out[:, k] += fk.gather(2, idx) * wgt[:, None, :].to(acc)
-    return out.reshape(B, K * C, D, H, W).to(features.dtype)
+            term = fk.gather(2, idx) * wgt[:, None, :].to(acc)
+            out[:, k] += torch.where(inside[:, None, :], term, torch.zeros_like(term))
+    return out.reshape(B, K * C, D, H, W).to(out_dtype or features.dtype)
 
 
-def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int) -> torch.Tensor:
+def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype=None) -> torch.Tensor:
     """Gradient to the features: grad ``(B, K·C, D, H, W)``, grid ``(G, K, D, H, W, 2)``
-    -> ``(B, K, C, h, w)`` (grad's dtype): each output scatters its bilinear weights back."""
+    -> ``(B, K, C, h, w)`` in ``dtype`` (default grad's): each output scatters its bilinear
+    weights back (taps outside the map scatter nothing)."""
     B, KC, D, H, W = grad.shape
     G, K = grid.shape[:2]
     C = KC // K
@@ -69,38 +80,137 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int) -> to
     g = grad.reshape(B, K, C, D * H * W).to(acc)
     out = grad.new_zeros((B, K, C, h * w), dtype=acc)
     for k in range(K):
-        for idx, wgt in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
+        for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
-            out[:, k].scatter_add_(2, idx, g[:, k] * wgt[:, None, :].to(acc))
-    return out.reshape(B, K, C, h, w).to(grad.dtype)
+            term = g[:, k] * wgt[:, None, :].to(acc)
+            out[:, k].scatter_add_(2, idx, torch.where(inside[:, None, :], term, torch.zeros_like(term)))
+    return out.reshape(B, K, C, h, w).to(dtype or grad.dtype)
 
 
 def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stride: int = 1,
-          phi_max_deg: float = 45.0) -> torch.Tensor:
+          phi_max_deg: float = 45.0, out_dtype=None) -> torch.Tensor:
     """Reference of :func:`fastsweep.sweep` (same signature): differentiable through plain ops.
 
     Args:
         features: ``(B, K, C, h, w)`` or a list of K ``(B, C, h, w)``.
         grid: ``(K, D, H, W, 2)`` or ``(B, K, D, H, W, 2)`` feature-pixel ``(u, v)``, NaN = invalid;
             or instead ``rig``, ``inverse_depths (D,)``, ``size=(H, W)``, ``stride``, ``phi_max_deg``.
+        out_dtype: the volume's dtype (default the features').
 
     Returns:
-        ``(B, K·C, D, H, W)`` in the features' dtype, camera-major channels.
+        ``(B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels.
     """
-    if grid is None:
-        grid = _grid_from_rig(features, rig, inverse_depths, size, stride, phi_max_deg)
-    F, grid = _validate.sweep_args(features, grid)
-    return sweep_forward(F, grid)
-
-
-def _grid_from_rig(features, rig, inverse_depths, size, stride, phi_max_deg):
-    from fastsweep.geometry import sweep_grid
-
-    if rig is None or inverse_depths is None or size is None:
-        raise ValueError("grid: pass a grid (K, D, H, W, 2), or rig=, inverse_depths= and size=(H, W)")
     F = _validate.sweep_features(features)
-    if len(rig) != F.shape[1]:
-        raise ValueError(f"rig: expected K={F.shape[1]} cameras like features {tuple(F.shape)}, got {len(rig)}")
-    H, W = size
-    return sweep_grid(rig, torch.as_tensor(inverse_depths), H, W, stride=stride, phi_max_deg=phi_max_deg,
-                      dtype=torch.float32, device=F.device)
+    out_dtype = _validate.sweep_out_dtype(out_dtype, F)
+    if grid is None:
+        rig, q, (H, W), stride, phi_max_deg = _validate.sweep_rig_args(F, rig, inverse_depths, size, stride,
+                                                                        phi_max_deg)
+        from fastsweep.geometry import sweep_grid
+
+        grid = sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi_max_deg, dtype=torch.float32,
+                          device=F.device)
+    elif rig is not None:
+        raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
+    F, grid = _validate.sweep_args(F, grid)
+    return sweep_forward(F, grid, out_dtype)
+
+
+# ---- mode (b): the rig as one float64 row per camera -------------------------------------------
+# Columns (the kernels read the same ones; fastsweep.kernels.sweep imports these names):
+MODEL, RVEC, T, R, MAX_FOV, THETA_MAX, STRIDE, IMAGE_SIZE, INTRINSICS, NCOEF, COEF = (
+    0, 1, 4, 7, 16, 17, 18, 19, 21, 26, 27)
+OCAM, KANNALA_BRANDT = 0, 1
+# INTRINSICS, five values: OCam (c, d, e, row_c, col_c); Kannala–Brandt (fx, fy, cx, cy, alpha).
+# COEF: the projection polynomial ascending, zero-padded to the rig's longest: OCam's inv_poly
+# a_0..a_n (ρ(θ)); Kannala–Brandt's θ_d(θ) = [0, 1, 0, k1, 0, k2, 0, k3, 0, k4]. Horner over
+# zero-padded leading coefficients gives bit-for-bit the unpadded value.
+
+
+def pack_rig(rig, stride: int = 1) -> torch.Tensor:
+    """A :class:`fastsweep.Rig` of OCam / Kannala–Brandt cameras -> ``(K, COEF + n)`` float64 (CPU).
+
+    ``R`` is the rig's own camera-to-rig rotation (row-major), so projecting from the packed rows
+    repeats :func:`fastsweep.sweep_grid`'s arithmetic.
+    """
+    from fastsweep.cameras import KannalaBrandtModel, OCamModel
+
+    n = max(int(_coefficients(cam).numel()) for cam in rig.cameras)
+    rows = torch.zeros(len(rig), COEF + n, dtype=torch.float64)
+    for k, cam in enumerate(rig.cameras):
+        row = rows[k]
+        if type(cam) is OCamModel:
+            row[MODEL] = OCAM
+            row[INTRINSICS:INTRINSICS + 5] = torch.tensor([*cam.affine, *cam.center], dtype=torch.float64)
+        elif type(cam) is KannalaBrandtModel:
+            row[MODEL] = KANNALA_BRANDT
+            row[INTRINSICS:INTRINSICS + 5] = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy, cam.alpha],
+                                                          dtype=torch.float64)
+        else:  # checked by _validate.sweep_rig_args; kept for direct callers
+            raise TypeError(f"rig.cameras[{k}]: in-kernel projection supports OCamModel and KannalaBrandtModel, "
+                            f"got {type(cam).__name__} (use fs.sweep_grid and the grid mode)")
+        row[RVEC:RVEC + 3] = rig.poses[k, :3]
+        row[T:T + 3] = rig.translations[k]
+        row[R:R + 9] = rig.rotations[k].reshape(9)
+        row[MAX_FOV] = cam.max_fov
+        row[THETA_MAX] = cam.theta_max
+        row[STRIDE] = stride
+        row[IMAGE_SIZE:IMAGE_SIZE + 2] = torch.tensor(cam.image_size, dtype=torch.float64)
+        coef = _coefficients(cam)
+        row[NCOEF] = coef.numel()
+        row[COEF:COEF + coef.numel()] = coef
+    return rows
+
+
+def _coefficients(cam) -> torch.Tensor:
+    return cam.inv_poly if hasattr(cam, "inv_poly") else cam.coeffs
+
+
+def unpack_rig(cameras: torch.Tensor):
+    """Inverse of :func:`pack_rig`: ``(Rig, stride)`` with the same projection, poses and
+    rotations (bit for bit: the rotations are recomputed from the same Rodrigues vectors).
+
+    The OCam cameras come back without their direct polynomial (projection does not use it).
+    """
+    from fastsweep.cameras import KannalaBrandtModel, OCamModel, Rig
+
+    rows = cameras.detach().to("cpu", torch.float64)
+    cams, poses = [], []
+    for row in rows:
+        vals = row.tolist()
+        a = vals[INTRINSICS:INTRINSICS + 5]
+        coef = vals[COEF:COEF + int(vals[NCOEF])]
+        size = (int(vals[IMAGE_SIZE]), int(vals[IMAGE_SIZE + 1]))
+        if int(vals[MODEL]) == OCAM:
+            cams.append(OCamModel(inv_poly=coef, poly=[0.0], center=a[3:5], affine=a[0:3], image_size=size,
+                                  max_fov=vals[MAX_FOV]))
+        else:
+            cams.append(KannalaBrandtModel(fx=a[0], fy=a[1], cx=a[2], cy=a[3], alpha=a[4], k=coef[3::2],
+                                           image_size=size, max_fov=vals[MAX_FOV]))
+        poses.append(vals[RVEC:RVEC + 3] + vals[T:T + 3])
+    strides = {int(s) for s in rows[:, STRIDE].tolist()}
+    return Rig(cams, poses), strides.pop()
+
+
+def grid_from_packed(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
+    """The grid that mode (b) samples: ``(K, N, H, W, 2)`` float32 on ``rays``' device.
+
+    Args:
+        cameras: ``(K, COEF + n)`` float64 from :func:`pack_rig`.
+        inverse_depths: ``(N,)`` float64, 1/m.
+        rays: ``(H, W, 3)`` float64 unit rays of the output grid (:func:`fastsweep.equirect_rays`).
+
+    Equal to :func:`fastsweep.sweep_grid` of the packed rig: the camera's own ``project`` on
+    ``R_kᵀ(r − q·t_k)`` in float64, divided by the stride, rounded to float32.
+    """
+    rig, stride = unpack_rig(cameras)
+    q = inverse_depths.to(rays.device, torch.float64)
+    out = []
+    for k, cam in enumerate(rig.cameras):
+        R, t = rig.rotations[k].to(rays.device), rig.translations[k].to(rays.device)
+        dirs = rays[None] - q[:, None, None, None] * t
+        out.append(cam.project(dirs @ R) / stride)
+    return torch.stack(out).to(torch.float32)
+
+
+__all__ = ["bilinear_taps", "sweep_forward", "sweep_backward", "sweep", "pack_rig", "unpack_rig",
+           "grid_from_packed"]

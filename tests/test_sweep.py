@@ -1,4 +1,13 @@
+"""fs.sweep (SPEC §2.1): the reference against its peers, the Triton kernels (under the
+interpreter) against the reference in both modes, the registered ops, the module.
+
+Interpreter shapes are tiny on purpose (every program runs in Python): the kernel tiles are
+forced small there (kernels/sweep.py) so that these shapes still cross pixel-tile, sphere-chunk,
+batch-block and channel-block edges.
+"""
+
 import math
+import sys
 
 import cv2
 import pytest
@@ -6,7 +15,15 @@ import torch
 import torch.nn.functional as F
 
 import fastsweep as fs
-from conftest import sample_config
+import fastsweep.nn  # noqa: F401
+import fastsweep.ops.sweep  # noqa: F401
+import fastsweep.reference.sweep  # noqa: F401
+from conftest import requires_triton, sample_config, tolerance_check
+from fastsweep import synthetic
+
+# the modules (fastsweep.reference.sweep and fastsweep.ops.sweep are also the names of functions)
+ref_mod = sys.modules["fastsweep.reference.sweep"]
+ops_mod = sys.modules["fastsweep.ops.sweep"]
 
 
 def grid_sample_peer(features, grid):
@@ -42,6 +59,25 @@ def random_grid(K, D, H, W, h, w, batch=None, seed=0):
     return grid
 
 
+def border_grid(h, w):
+    """(1, 1, 12, 12, 2): every pairing of coordinates on, just inside and just past the
+    border, at the centre, and non-finite."""
+    def values(n):
+        return [-1.5, -1.0, -1e-4, 0.0, 0.5, n - 1.5, n - 1 - 1e-4, n - 1.0, n - 1 + 1e-4, n - 0.5, math.nan,
+                math.inf]
+    u = torch.tensor(values(w), dtype=torch.float64)
+    v = torch.tensor(values(h), dtype=torch.float64)
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    return torch.stack([uu, vv], -1)[None, None]
+
+
+def nan_equal(a, b):
+    return torch.equal(torch.isnan(a), torch.isnan(b)) and torch.equal(a.nan_to_num(), b.nan_to_num())
+
+
+# ---- the reference -----------------------------------------------------------------------------
+
+
 @pytest.mark.parametrize("batched_grid", [False, True])
 def test_reference_equals_grid_sample(batched_grid):
     B, K, C, h, w = 2, 3, 5, 7, 9
@@ -50,6 +86,8 @@ def test_reference_equals_grid_sample(batched_grid):
     out = fs.reference.sweep(feats, grid)
     assert out.shape == (B, K * C, 4, 3, 6)
     assert torch.allclose(out, grid_sample_peer(feats, grid), atol=1e-12)
+    edge = border_grid(h, w)
+    assert torch.allclose(fs.reference.sweep(feats[:, :1], edge), grid_sample_peer(feats[:, :1], edge), atol=1e-12)
 
 
 def test_reference_list_features_and_dtypes():
@@ -61,6 +99,16 @@ def test_reference_list_features_and_dtypes():
     half = fs.reference.sweep([f.half() for f in feats], grid)
     assert half.dtype == torch.float16
     assert torch.allclose(half.float(), a, atol=2e-2)
+    assert fs.reference.sweep(feats, grid, out_dtype=torch.bfloat16).dtype == torch.bfloat16
+
+
+def test_reference_outside_taps_add_exact_zeros():
+    # an inf beside the map's edge must not leak into samples whose taps there are outside
+    feats = torch.zeros(1, 1, 1, 3, 4, dtype=torch.float64)
+    feats[..., 1, 3] = math.inf  # the last column; u = 4 clamps onto it
+    grid = torch.tensor([[[[[3.0, 1.0], [4.0, 1.0], [3.5, 1.0]]]]], dtype=torch.float64)
+    out = fs.reference.sweep(feats, grid)[0, 0, 0, 0]
+    assert out.tolist() == [math.inf, 0.0, math.inf]
 
 
 def test_size_one_maps():
@@ -74,52 +122,372 @@ def test_size_one_maps():
     assert torch.allclose(out[:, 2], 0.5 * f[:, 2])
 
 
-def test_gradcheck_and_explicit_backward():
-    B, K, C, h, w = 2, 2, 3, 5, 6
+def test_gradcheck_explicit_backward_and_double_backward():
+    B, K, C, h, w = 1, 2, 2, 4, 5
     feats = torch.randn(B, K, C, h, w, dtype=torch.float64, requires_grad=True)
-    grid = random_grid(K, 2, 3, 4, h, w, seed=3)
+    grid = random_grid(K, 2, 2, 3, h, w, seed=3)
     assert torch.autograd.gradcheck(lambda f: fs.reference.sweep(f, grid), (feats,))
     assert torch.autograd.gradcheck(lambda f: fs.sweep(f, grid), (feats,))
-    g = torch.randn(B, K * C, 2, 3, 4, dtype=torch.float64)
+    # sweep is linear: the second derivative exists (the sweep again), through both call paths
+    assert torch.autograd.gradgradcheck(lambda f: fs.sweep(f, grid), (feats,))
+    assert torch.autograd.gradgradcheck(lambda f: torch.ops.fastsweep.sweep(f, grid[None], torch.float64),
+                                        (feats,))
+    g = torch.randn(B, K * C, 2, 2, 3, dtype=torch.float64)
     (auto,) = torch.autograd.grad(fs.reference.sweep(feats, grid), feats, g)
     explicit = fs.reference.sweep_backward(g, grid[None], h, w)
     assert torch.allclose(auto, explicit, atol=1e-12)
 
 
-def test_registered_op_opcheck_and_compile():
+# ---- the Triton kernels against the reference (interpreter) ------------------------------------
+
+
+def _features(B, K, C, h, w, dtype, channels_last=False, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    f = torch.randn(B * K, C, h, w, generator=g)
+    if channels_last:  # what a channels_last CNN over B·K images gives, reshaped
+        f = f.to(memory_format=torch.channels_last)
+    return f.view(B, K, C, h, w).to(dtype)
+
+
+def _check_forward_backward(feats, grid, out_dtype=None, seed=1):
+    """Kernel forward and both backward paths against the reference (tolerance rule)."""
+    from fastsweep.kernels import sweep as k
+
+    grid6 = grid if grid.ndim == 6 else grid[None]
+    h, w = feats.shape[-2:]
+    out = k.sweep_forward(feats, grid, out_dtype)
+    odt = out_dtype or feats.dtype
+    assert out.dtype == odt and out.is_contiguous()
+    tolerance_check("S", out, ref_mod.sweep_forward(feats, grid6, odt),
+                    ref_mod.sweep_forward(feats.double(), grid6.double()))
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed)).to(odt)
+    ref = ref_mod.sweep_backward(g, grid6, h, w, feats.dtype)
+    ref64 = ref_mod.sweep_backward(g.double(), grid6.double(), h, w)
+    scale = ref_mod.sweep_backward(g.double().abs(), grid6.double(), h, w)  # Σ|terms|: the sum's condition
+    cl = feats.shape[2] > 1 and feats.stride(2) == 1
+    for path in ("atomic", "gather"):
+        dF = k.sweep_backward(g, grid, h, w, feats.dtype, channels_last=cl, path=path)
+        assert dF.dtype == feats.dtype and dF.shape == feats.shape and (dF.stride(2) == 1) == cl
+        tolerance_check(f"dF ({path})", dF, ref, ref64, scale=scale)
+
+
+CASES = {
+    # name: (B, K, C, h, w, N, H, W, features dtype, out_dtype, channels_last, per-batch grid, grid dtype)
+    "base": (2, 2, 3, 6, 7, 3, 3, 5, torch.float32, None, False, False, torch.float32),
+    "per_batch_grid_f64": (2, 2, 3, 6, 7, 3, 3, 5, torch.float32, None, False, True, torch.float64),
+    "k1_c1": (1, 1, 1, 5, 6, 3, 3, 5, torch.float32, None, False, False, torch.float32),
+    "channels_last_odd_c": (1, 2, 5, 6, 7, 2, 3, 5, torch.float32, None, True, False, torch.float32),
+    "float16": (2, 1, 3, 6, 7, 3, 3, 5, torch.float16, None, False, False, torch.float32),
+    "bfloat16_channels_last": (1, 2, 3, 6, 7, 2, 3, 5, torch.bfloat16, None, True, False, torch.float32),
+    "bf16_volume_of_f32": (2, 1, 3, 6, 7, 3, 3, 5, torch.float32, torch.bfloat16, False, False, torch.float32),
+    "f32_volume_of_f16": (1, 2, 3, 6, 7, 2, 3, 5, torch.float16, torch.float32, False, True, torch.float16),
+}
+
+
+@requires_triton
+@pytest.mark.parametrize("case", list(CASES))
+def test_kernels_match_reference(case, nan_scratch):
+    B, K, C, h, w, N, H, W, dtype, out_dtype, cl, per_batch, gdtype = CASES[case]
+    feats = _features(B, K, C, h, w, dtype, cl)
+    grid = random_grid(K, N, H, W, h, w, batch=B if per_batch else None, seed=len(case)).to(gdtype)
+    _check_forward_backward(feats, grid, out_dtype)
+
+
+@requires_triton
+def test_kernels_on_and_past_the_border(nan_scratch):
+    h, w = 4, 5
+    feats = _features(1, 1, 3, h, w, torch.float32)
+    _check_forward_backward(feats, border_grid(h, w).float())
+
+
+@requires_triton
+def test_grid_expanded_over_the_batch_is_read_once():
+    from fastsweep.kernels import sweep as k
+
+    feats = _features(3, 1, 2, 5, 6, torch.float32)
+    grid = random_grid(1, 2, 2, 3, 5, 6).float()
+    out = k.sweep_forward(feats, grid[None].expand(3, -1, -1, -1, -1, -1))
+    assert torch.equal(out, k.sweep_forward(feats, grid))
+
+
+# ---- determinism -------------------------------------------------------------------------------
+
+
+@requires_triton
+def test_deterministic_mode_takes_the_gather_and_repeats_bits(monkeypatch):
+    from fastsweep.kernels import sweep as k
+
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    calls = []
+    real = k._gather_backward
+    monkeypatch.setattr(k, "_gather_backward", lambda *a: calls.append(1) or real(*a))
+    feats = _features(2, 2, 3, 6, 7, torch.float32).requires_grad_()
+    grid = random_grid(2, 3, 3, 5, 6, 7).float()
+    g = torch.randn(2, 6, 3, 3, 5)
+
+    def grad():
+        (d,) = torch.autograd.grad(fs.sweep(feats, grid), feats, g)
+        return d
+
+    fast = grad()
+    assert not calls  # outside deterministic mode: the atomic path
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        k.clear_inverse_maps()
+        first = grad()  # builds the inverse map
+        second = grad()  # reuses it
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    assert len(calls) == 2
+    assert torch.equal(first, second)
+    assert torch.allclose(first, fast, atol=1e-5)
+
+
+@requires_triton
+def test_inverse_map_is_cached_per_grid_and_rebuilt_after_in_place_change():
+    from fastsweep.kernels import sweep as k
+
+    k.clear_inverse_maps()
+    h, w = 5, 6
+    grid = random_grid(1, 2, 2, 3, h, w).float()
+    s = k._grid_sampling(grid, 1, 1)
+    a = k.inverse_map(s, h, w)
+    assert k.inverse_map(s, h, w)[1] is a[1]
+    # every tap inside the map appears once, under the feature pixel it reads
+    taps = ref_mod.bilinear_taps(grid.reshape(-1, 2), h, w)
+    rowptr, ent = a
+    assert int(rowptr[-1]) == sum(int(t[2].sum()) for t in taps) == ent.numel()
+    for j in range(h * w):
+        for e in ent[rowptr[j]:rowptr[j + 1]].tolist():
+            idx, _, inside = taps[e % 4]
+            assert bool(inside[e // 4]) and int(idx[e // 4]) == j
+    grid.mul_(0.5)
+    assert k.inverse_map(k._grid_sampling(grid, 1, 1), h, w)[1] is not a[1]
+
+
+# ---- mode (b): the rig projected inside the kernel ---------------------------------------------
+
+
+def _kb_rig():
+    """A Kannala–Brandt pair and an OCam camera in one rig (per-camera model branch)."""
+    K = [[95.0, 0.0, 99.5], [0.0, 94.0, 95.5], [0.0, 0.0, 1.0]]
+    D = [0.08, -0.02, 0.004, -0.0005]
+    kb = fs.KannalaBrandtModel.from_opencv(K, D, (192, 200), max_fov=190.0)
+    ocam = synthetic.default_rig(scale=0.25).cameras[0]
+    poses = [[0.0, 0.0, 0.0, 0.0, 0.0, 0.3], [0.0, math.pi, 0.0, 0.0, 0.0, -0.3], [0.0, math.pi / 2, 0.0, 0.3, 0.0, 0.0]]
+    return fs.Rig([kb, fs.KannalaBrandtModel.from_opencv(K, D, (192, 200), max_fov=190.0), ocam], poses, min_depth=0.5)
+
+
+def _rig(name):
+    return _kb_rig() if name == "kannala_brandt" else fs.Rig.from_omnimvs_config(sample_config(name))
+
+
+@requires_triton
+@pytest.mark.parametrize("name", ["sunny_single", "itbt_sample", "kannala_brandt"])
+def test_in_kernel_projection_equals_sweep_grid(name):
+    from fastsweep.kernels import sweep as k
+
+    rig = _rig(name)
+    q = fs.inverse_depths(3, rig.min_depth)
+    H, W, stride, phi = 3, 16, 4, 60.0
+    cams = ref_mod.pack_rig(rig, stride)
+    rays = fs.equirect_rays(H, W, phi)
+    grid = fs.sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi)
+    assert nan_equal(ref_mod.grid_from_packed(cams, q, rays), grid)  # the packed rig is the rig
+    got = k.project_rig(cams, q, rays)
+    assert torch.equal(torch.isnan(got), torch.isnan(grid))
+    assert 0.2 < float(torch.isfinite(grid[..., 0]).float().mean()) < 1.0  # both valid and invalid points
+    # float64 in the kernel, then rounded: the same float32 values (at most one unit apart where
+    # a float64 last bit straddles a float32 rounding boundary)
+    ulp = torch.finfo(torch.float32).eps * grid.abs().nan_to_num()
+    assert bool(((got - grid).abs().nan_to_num() <= ulp).all())
+
+
+@requires_triton
+@pytest.mark.parametrize("name", ["sunny_single", "kannala_brandt"])
+def test_rig_mode_equals_grid_mode(name, monkeypatch, nan_scratch):
+    """Replaces the old rig-path test (which compared sweep_grid + sweep with itself): the
+    in-kernel projection, forward and both backward paths, against the grid mode."""
+    from fastsweep.kernels import sweep as k
+
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    rig = _rig(name)
+    stride = 32 if name == "sunny_single" else 8  # 24×25 maps (the interpreter runs every program)
+    h, w = (round(s / stride) for s in rig.cameras[0].image_size)
+    q = fs.inverse_depths(3, rig.min_depth)
+    H, W = 2, 8
+    feats = _features(1, len(rig), 2, h, w, torch.float32, seed=5)
+    grid = fs.sweep_grid(rig, q, H, W, stride=stride)
+    a = k.sweep_forward(feats, grid)
+    b = fs.sweep(feats, rig=rig, inverse_depths=q, size=(H, W), stride=stride)
+    assert torch.equal(a, b)
+    tolerance_check("S", b, fs.reference.sweep(feats, grid), fs.reference.sweep(feats.double(), grid.double()))
+    cams, q64, rays = ops_mod.rig_tensors(rig, q, (H, W), stride, 45.0, feats.device)
+    g = torch.randn(a.shape, generator=torch.Generator().manual_seed(2))
+    for path in ("atomic", "gather"):
+        da = k.sweep_backward(g, grid, h, w, torch.float32, path=path)
+        db = k.sweep_rig_backward(g, cams, q64, rays, h, w, torch.float32, path=path)
+        assert torch.equal(da, db), path
+
+
+def test_rig_mode_reference_equals_grid_mode():
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(4, rig.min_depth)
+    feats = torch.randn(2, 4, 3, 19, 20, dtype=torch.float64)
+    grid = fs.sweep_grid(rig, q, 4, 8, stride=2)
+    out = fs.sweep(feats, rig=rig, inverse_depths=q, size=(4, 8), stride=2)  # CPU: the reference
+    assert torch.equal(out, fs.reference.sweep(feats, grid))
+    assert torch.equal(out, fs.reference.sweep(feats, rig=rig, inverse_depths=q, size=(4, 8), stride=2))
+
+
+@requires_triton
+def test_rig_mode_deterministic_repeats_bits(monkeypatch):
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(2, rig.min_depth)
+    feats = _features(1, 4, 2, 19, 20, torch.bfloat16).requires_grad_()
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        S = fs.sweep(feats, rig=rig, inverse_depths=q, size=(2, 8), stride=2, out_dtype=torch.float32)
+        g = torch.randn(S.shape)
+        d1, = torch.autograd.grad(S, feats, g, retain_graph=True)
+        d2, = torch.autograd.grad(S, feats, g)
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    assert S.dtype == torch.float32 and d1.dtype == torch.bfloat16
+    assert torch.equal(d1, d2)
+    grid = fs.sweep_grid(rig, q, 2, 8, stride=2)
+    ref = fs.reference.sweep_backward(g, grid[None], 19, 20, torch.bfloat16)
+    tolerance_check("dF", d1, ref, fs.reference.sweep_backward(g.double(), grid[None].double(), 19, 20),
+                    scale=fs.reference.sweep_backward(g.double().abs(), grid[None].double(), 19, 20))
+
+
+# ---- the registered ops, the eager path, compile -----------------------------------------------
+
+
+def _small_rig_inputs(dtype=torch.float32):
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(2, rig.min_depth)
+    feats = torch.randn(1, 4, 2, 19, 20, dtype=dtype)
+    return rig, q, feats, ops_mod.rig_tensors(rig, q, (2, 4), 2, 45.0, "cpu")
+
+
+def test_registered_ops_opcheck():
     feats = torch.randn(2, 2, 3, 5, 6, requires_grad=True)
     grid = random_grid(2, 2, 3, 4, 5, 6).float()[None]
-    torch.library.opcheck(torch.ops.fastsweep.sweep.default, (feats, grid))
+    ops = torch.ops.fastsweep
+    torch.library.opcheck(ops.sweep.default, (feats, grid, torch.bfloat16))
+    g = torch.randn(2, 6, 2, 3, 4, requires_grad=True)
+    torch.library.opcheck(ops.sweep_backward.default, (g, grid, 5, 6, torch.float32, True))  # channels-last
+    _, _, f, (cams, q, rays) = _small_rig_inputs()
+    f.requires_grad_()
+    torch.library.opcheck(ops.sweep_rig.default, (f, cams, q, rays, torch.float32))
+    gr = torch.randn(1, 8, 2, 2, 4, requires_grad=True)
+    torch.library.opcheck(ops.sweep_rig_backward.default, (gr, cams, q, rays, 19, 20, torch.float32, False))
 
-    def f(x):
-        return fs.sweep(x, grid).square().sum()
 
-    compiled = torch.compile(f, fullgraph=True)
-    loss = compiled(feats)
-    (g1,) = torch.autograd.grad(loss, feats)
-    (g2,) = torch.autograd.grad(f(feats), feats)
-    assert torch.allclose(loss, f(feats)) and torch.allclose(g1, g2, atol=1e-5)
-
-
-def test_rig_path_equals_grid_path():
-    rig = fs.Rig.from_omnimvs_config(sample_config("sunny_single"))
-    q = fs.inverse_depths(3, rig.min_depth)
-    feats = torch.randn(1, 4, 2, 192, 200)
-    grid = fs.sweep_grid(rig, q, 8, 32, stride=4)
+def test_eager_path_equals_registered_op_and_tracing_sees_the_op():
+    feats = torch.randn(1, 2, 3, 5, 6, requires_grad=True)
+    grid = random_grid(2, 2, 3, 4, 5, 6).float()
+    g = torch.randn(1, 6, 2, 3, 4)
     a = fs.sweep(feats, grid)
-    b = fs.sweep(feats, rig=rig, inverse_depths=q, size=(8, 32), stride=4)
+    b = torch.ops.fastsweep.sweep(feats, grid[None], torch.float32)
     assert torch.equal(a, b)
+    assert torch.equal(*(torch.autograd.grad(x, feats, g)[0] for x in (a, b)))
+    gm = torch.fx.experimental.proxy_tensor.make_fx(lambda f: fs.sweep(f, grid))(feats.detach())
+    assert "fastsweep.sweep" in str(gm.graph)
+    _, _, f, (cams, q, rays) = _small_rig_inputs()
+    gm = torch.fx.experimental.proxy_tensor.make_fx(lambda x: ops_mod.sweep_packed(x, cams, q, rays))(f)
+    assert "fastsweep.sweep_rig" in str(gm.graph)
+
+
+@requires_triton
+def test_compile_fullgraph_both_modes(monkeypatch):
+    """Both ops, forward and backward, under inductor (each graph just the op: no C++ kernel to
+    build), Triton under the interpreter; the functional mode (b), whose rig packing dynamo must
+    not trace, under aot_eager."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    rig, q, feats, _ = _small_rig_inputs()
+    grid = fs.sweep_grid(rig, q, 2, 4, stride=2)
+    module = fs.nn.SphericalSweep(rig, q, (2, 4), stride=2)
+    x = feats.requires_grad_()
+    cases = ((lambda t: fs.sweep(t, grid, out_dtype=torch.bfloat16), "inductor"), (module, "inductor"),
+             (lambda t: fs.sweep(t, rig=rig, inverse_depths=q, size=(2, 4), stride=2), "aot_eager"))
+    for fn, backend in cases:
+        out = torch.compile(fn, fullgraph=True, backend=backend)(x)
+        g = torch.randn(out.shape, generator=torch.Generator().manual_seed(0)).to(out.dtype)
+        (g1,) = torch.autograd.grad(out, x, g)
+        ref = fn(x)
+        (g2,) = torch.autograd.grad(ref, x, g)
+        assert torch.equal(out, ref) and torch.equal(g1, g2), backend
+
+
+@requires_triton
+def test_double_backward_through_the_kernels(monkeypatch):
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    feats = torch.randn(1, 1, 2, 4, 5, requires_grad=True)
+    grid = random_grid(1, 2, 2, 3, 4, 5).float()
+    g = torch.randn(1, 2, 2, 2, 3, requires_grad=True)
+    (dF,) = torch.autograd.grad(fs.sweep(feats, grid), feats, g, create_graph=True)
+    v = torch.randn_like(dF)
+    (gg,) = torch.autograd.grad(dF, g, v)  # ∂<dF, v>/∂g = sweep(v)
+    assert torch.allclose(gg, fs.reference.sweep(v, grid), atol=1e-6)
+
+
+# ---- the module --------------------------------------------------------------------------------
+
+
+def test_spherical_sweep_module_buffers_and_reference_path():
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(3, rig.min_depth)
+    m = fs.nn.SphericalSweep(rig, q, (3, 8), stride=2)
+    assert set(m.state_dict()) == {"cameras", "inverse_depths"}
+    assert {n for n, _ in m.named_buffers()} == {"cameras", "inverse_depths", "rays"}
+    m.half()  # dtype casts leave the float64 geometry alone
+    assert all(b.dtype == torch.float64 for b in m.buffers())
+    feats = torch.randn(2, 4, 3, 19, 20)
+    out = m(feats)
+    assert torch.equal(out, fs.sweep(feats, fs.sweep_grid(rig, q, 3, 8, stride=2)))
+    assert m._grid is not None  # the CPU reference keeps its grid...
+    m2 = fs.nn.SphericalSweep(rig, q * 0.5, (3, 8), stride=2)
+    m2.load_state_dict(m.state_dict())
+    assert torch.equal(m2(feats), out)
+    moved = m.to("meta")
+    assert moved.cameras.device.type == "meta" and moved.cameras.dtype == torch.float64 and m._grid is None
+    bf = fs.nn.SphericalSweep(rig, q, (3, 8), stride=2, out_dtype=torch.bfloat16)
+    assert bf(feats).dtype == torch.bfloat16
+
+
+@requires_triton
+def test_spherical_sweep_module_uses_the_in_kernel_projection(monkeypatch):
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(3, rig.min_depth)
+    m = fs.nn.SphericalSweep(rig, q, (3, 8), stride=2)
+    feats = torch.randn(1, 4, 2, 19, 20)
+    out = m(feats)
+    assert m._grid is None  # ...the kernel path never builds one
+    assert torch.equal(out, fs.sweep(feats, fs.sweep_grid(rig, q, 3, 8, stride=2)))
+
+
+# ---- errors ------------------------------------------------------------------------------------
 
 
 def test_bad_inputs():
     feats = torch.randn(1, 4, 2, 8, 9)
     grid = torch.zeros(4, 3, 2, 5, 2)
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(3, 1.0)
     with pytest.raises(ValueError, match=r"features: expected shape \(B, K, C, h, w\)"):
         fs.sweep(feats[0], grid)
     with pytest.raises(ValueError, match=r"grid: expected K=4"):
         fs.sweep(feats, grid[:3])
     with pytest.raises(ValueError, match=r"grid: expected shape \(K, D, H, W, 2\)"):
         fs.sweep(feats, grid[..., :1])
+    with pytest.raises(ValueError, match=r"grid: expected batch 1 or B=1"):
+        fs.sweep(feats, grid.expand(2, -1, -1, -1, -1, -1))
     with pytest.raises(TypeError, match="features: expected a floating tensor"):
         fs.sweep(feats.long(), grid)
     with pytest.raises(TypeError, match="grid: expected a floating tensor"):
@@ -130,9 +498,59 @@ def test_bad_inputs():
         fs.sweep([feats[:, 0], feats[:, 1, :1]], grid[:2])
     with pytest.raises(ValueError, match="rig="):
         fs.sweep(feats)
+    with pytest.raises(TypeError, match="out_dtype: expected one of"):
+        fs.sweep(feats, grid, out_dtype=torch.int32)
+    with pytest.raises(ValueError, match="not both"):
+        fs.sweep(feats, grid, rig=rig, inverse_depths=q, size=(2, 4))
+    with pytest.raises(TypeError, match="rig: expected a fastsweep.Rig"):
+        fs.sweep(feats, rig=[1, 2], inverse_depths=q, size=(2, 4))
+    with pytest.raises(ValueError, match=r"rig: expected K=2 cameras"):
+        fs.sweep(feats[:, :2], rig=rig, inverse_depths=q, size=(2, 4))
+    with pytest.raises(ValueError, match=r"inverse_depths: expected a \(D,\) tensor"):
+        fs.sweep(feats, rig=rig, inverse_depths=q[None], size=(2, 4))
+    with pytest.raises(ValueError, match="inverse_depths: expected finite"):
+        fs.sweep(feats, rig=rig, inverse_depths=q / 0, size=(2, 4))
+    with pytest.raises(ValueError, match=r"size: expected \(H, W\)"):
+        fs.sweep(feats, rig=rig, inverse_depths=q, size=(2, 0))
+    with pytest.raises(ValueError, match="stride: expected a positive integer"):
+        fs.sweep(feats, rig=rig, inverse_depths=q, size=(2, 4), stride=0)
+    with pytest.raises(ValueError, match=r"phi_max_deg: expected a half-height in \(0, 90\]"):
+        fs.sweep(feats, rig=rig, inverse_depths=q, size=(2, 4), phi_max_deg=120)
+
+    class Custom(fs.OCamModel):
+        pass
+
+    odd = fs.Rig([Custom(**{k: getattr(rig.cameras[0], k) for k in ("inv_poly", "poly", "center", "affine",
+                                                                     "image_size", "max_fov")})] * 4, rig.poses)
+    with pytest.raises(TypeError, match=r"rig.cameras\[0\]: the in-kernel projection supports"):
+        fs.sweep(feats, rig=odd, inverse_depths=q, size=(2, 4))
+    with pytest.raises(TypeError, match=r"rig.cameras\[0\]"):
+        fs.nn.SphericalSweep(odd, q, (2, 4))
 
 
-def _best_sphere_variance(rig, feats, h, w, H=80, W=320, D=24):
+@requires_triton
+def test_kernel_launchers_refuse_bad_inputs():
+    from fastsweep.kernels import sweep as k
+
+    feats = torch.randn(1, 2, 3, 5, 6)
+    grid = torch.zeros(2, 1, 2, 3, 2)
+    with pytest.raises(TypeError, match="features: the Triton kernel takes float16/bfloat16/float32"):
+        k.sweep_forward(feats.double(), grid)
+    with pytest.raises(ValueError, match=r"grid: expected shape \(K=2"):
+        k.sweep_forward(feats, grid[:1])
+    with pytest.raises(ValueError, match=r"grad: expected shape \(B, K·C, 1, 2, 3\)"):
+        k.sweep_backward(torch.zeros(1, 6, 1, 2, 4), grid, 5, 6, torch.float32)
+    with pytest.raises(ValueError, match="cameras: expected the packed rig"):
+        k.sweep_rig_forward(feats, torch.zeros(2, 5), torch.zeros(2, dtype=torch.float64),
+                            torch.zeros(2, 3, 3, dtype=torch.float64))
+    with pytest.raises(ValueError, match="path: expected 'atomic' or 'gather'"):
+        k.sweep_backward(torch.zeros(1, 6, 1, 2, 3), grid, 5, 6, torch.float32, path="scatter")
+
+
+# ---- a real frame ------------------------------------------------------------------------------
+
+
+def _best_sphere_variance(rig, feats, h, w, H=64, W=256, D=24):
     """Mean over overlapping pixels of the cross-camera variance at each pixel's best sphere."""
     q = fs.inverse_depths(D, rig.min_depth)
     grid = fs.sweep_grid(rig, q, H, W)

@@ -5,41 +5,74 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from fastsweep import _backend, _validate
 from fastsweep.cameras import Rig
-from fastsweep.geometry import sweep_grid
-from fastsweep.ops import sweep
+from fastsweep.geometry import equirect_rays
+from fastsweep.ops import sweep as _sweep
+from fastsweep.ops.sweep import sweep_packed
+from fastsweep.reference.sweep import grid_from_packed, pack_rig
+
+_GEOMETRY = ("cameras", "inverse_depths", "rays")
 
 
 class SphericalSweep(nn.Module):
     """Sweep K fisheye feature maps onto spheres around the rig centre (SPEC §2.1).
 
     Args:
-        rig: the K cameras (:class:`fastsweep.Rig`).
+        rig: the K cameras (:class:`fastsweep.Rig`; OCam or Kannala–Brandt models).
         inverse_depths: ``(N,)`` sphere inverse depths (1/m).
         size: ``(H, W)`` of the equirect output.
         stride: total stride s of the feature maps (image pixel u is feature pixel u/s).
         phi_max_deg: half-height of the equirect grid.
+        out_dtype: the volume's dtype (default the features'; ``torch.bfloat16`` halves what the
+            3D network reads).
 
     ``forward(features)``: ``(B, K, C, h, w)`` (or a list of K ``(B, C, h, w)``) ->
-    ``(B, K·C, N, H, W)`` in the features' dtype.
+    ``(B, K·C, N, H, W)``. On CUDA the cameras are projected inside the kernel (mode (b): no grid
+    exists); on the CPU the reference samples a float32 grid it builds once per device and
+    keeps (not a buffer).
 
-    Buffers: ``inverse_depths`` (saved in ``state_dict``) and the sampling grid
-    ``(K, N, H, W, 2)`` float32 (not saved: it is recomputed from the rig).
+    Buffers, all float64 (``.half()`` / ``.to(dtype)`` move them but never cast them: the
+    projection needs float64): ``cameras`` ``(K, P)`` (the packed rig,
+    :func:`fastsweep.reference.sweep.pack_rig`) and ``inverse_depths`` ``(N,)``, both saved in
+    ``state_dict``; ``rays`` ``(H, W, 3)``, recomputed from ``size`` and ``phi_max_deg``, not saved.
     """
 
-    def __init__(self, rig: Rig, inverse_depths, size, stride: int = 1, phi_max_deg: float = 45.0):
+    def __init__(self, rig: Rig, inverse_depths, size, stride: int = 1, phi_max_deg: float = 45.0,
+                 out_dtype: torch.dtype | None = None):
         super().__init__()
+        probe = torch.empty((1, len(rig) if isinstance(rig, Rig) else 0, 1, 1, 1))
+        rig, q, size, stride, phi = _validate.sweep_rig_args(probe, rig, inverse_depths, tuple(size), stride,
+                                                             phi_max_deg)
         self.rig = rig
-        self.size = (int(size[0]), int(size[1]))
-        self.stride = int(stride)
-        self.phi_max_deg = float(phi_max_deg)
-        q = torch.as_tensor(inverse_depths, dtype=torch.float64)
-        self.register_buffer("inverse_depths", q.float())
-        grid = sweep_grid(rig, q, *self.size, stride=self.stride, phi_max_deg=self.phi_max_deg)
-        self.register_buffer("grid", grid, persistent=False)
+        self.size, self.stride, self.phi_max_deg = size, stride, phi
+        self.out_dtype = None if out_dtype is None else _validate.sweep_out_dtype(out_dtype, probe)
+        self.register_buffer("cameras", pack_rig(rig, stride))
+        self.register_buffer("inverse_depths", q.clone())
+        self.register_buffer("rays", equirect_rays(*size, phi, dtype=torch.float64), persistent=False)
+        self._grid = None  # (key, grid): the CPU reference's grid
+
+    def _apply(self, fn, recurse=True):
+        # follow device moves, ignore dtype casts: float64 geometry is what the kernels project
+        geometry = {n: self._buffers[n] for n in _GEOMETRY}
+        self._grid = None
+        super()._apply(fn, recurse)
+        for n, t in geometry.items():
+            moved = self._buffers[n]
+            self._buffers[n] = t.to(moved.device) if moved.dtype != torch.float64 else moved
+        return self
+
+    def _reference_grid(self) -> Tensor:
+        key = (self.cameras.device, *((id(t), t._version) for t in (self.cameras, self.inverse_depths, self.rays)))
+        if self._grid is None or self._grid[0] != key:
+            self._grid = (key, grid_from_packed(self.cameras, self.inverse_depths, self.rays))
+        return self._grid[1]
 
     def forward(self, features) -> Tensor:
-        return sweep(features, self.grid)
+        F = _validate.sweep_features(features)
+        if _backend.use_triton(F) or torch.compiler.is_compiling():
+            return sweep_packed(F, self.cameras, self.inverse_depths, self.rays, self.out_dtype)
+        return _sweep(F, self._reference_grid(), out_dtype=self.out_dtype)
 
     def extra_repr(self) -> str:
         return (f"cameras={len(self.rig)}, num_spheres={self.inverse_depths.numel()}, size={self.size}, "
