@@ -5,18 +5,25 @@ forward+backward, over B 1–8 and D 48–192 at the paper's 160×640 output; re
 against the copy bandwidth measured in the same run and the peak memory of forward+backward.
 
 Bytes the op must move (the floor, from the launchers): forward reads V once and writes six
-float32 maps; backward reads V once more, writes dV, and reads six float32 maps.
+float32 maps (24 B per pixel); backward reads V once more, writes dV, and reads eight float32
+maps (d̂, v̂, ĉ, ℓ and four incoming gradients: 32 B per pixel). Where V fits in L2 (``V_in_L2``)
+the backward's second read of V may come from L2: that row's "% of copy" is L2-assisted.
+
+The GPU section (``gpu_section``) first checks correctness per element (fastsweep.testing's
+rule) on fresh random data in three dtypes, then runs issue 12's adversarial cases with every
+candidate tile of both kernels forced, then times.
 """
 
 from __future__ import annotations
 
 import math
+import os
 
 import torch
 
 import fastsweep as fs
 from bench import harness
-from fastsweep.testing import tolerance_check
+from fastsweep import testing
 from fastsweep.types import SoftArgmaxOutput
 
 SIZES = [(1, 96), (2, 96), (4, 96), (8, 96), (4, 48), (4, 192), (1, 48), (1, 192)]
@@ -32,37 +39,104 @@ def _grads(out):
     return [out.index, out.expectation, out.confidence, out.entropy]
 
 
-def check_correctness(shape=(2, 96, 40, 160), seed=None) -> list[dict]:
-    """Triton vs reference on fresh random data, every output and dV, three dtypes."""
-    g = torch.Generator(device="cuda")
-    g.seed() if seed is None else g.manual_seed(seed)
+def _fresh_V(shape, dtype, g, kind, device="cuda"):
+    """Fresh random responses: "ordinary" (the network's scale, −inf hypotheses) or "extreme"
+    (pixels of their own: flat 1e4 maxima, a 1e4 spike, a 1e4 offset, all-masked pixels), so that
+    the per-element rule stays sharp at the ordinary ones."""
+    V = torch.randn(shape, device=device, generator=g) * 4
+    V[:, ::7, ::5] = -math.inf
+    if kind == "extreme":
+        V[0, :, 0, :3] = 1e4
+        V[0, shape[1] // 2, 1, :3] = 1e4
+        V[-1, :, 2, :5] += 1e4
+        V[-1, :, 3, :2] = -math.inf
+    return V.to(dtype)
+
+
+def check_correctness(shape=(2, 96, 40, 160), seed=None, device="cuda") -> list[dict]:
+    """The public op (tuned tiles) against the references on fresh random data, per element, in
+    three dtypes: the six outputs, dV end to end (autograd through the op; judged at the
+    magnitudes its float32 saved maps carry) and dV given the float64 maps (strict)."""
+    g = torch.Generator(device=device)
+    seed = _fresh_seed() if seed is None else seed
+    g.manual_seed(seed)
     rows = []
     B, D, h, w = shape
     for dtype in (torch.float32, torch.float16, torch.bfloat16):
-        V = (torch.randn(shape, device="cuda", generator=g) * 4).to(dtype)
-        V[:, ::7, ::5] = -math.inf
-        V[0, :, 0, :3] = 1e4
-        Vr = V.detach().requires_grad_()
-        out = fs.softargmax_confidence(Vr, 0.5)
-        ref = fs.reference.softargmax_confidence(V, 0.5)
-        ref64 = fs.reference.softargmax_confidence(V.double(), 0.5)
-        gs = [torch.randn(B, h, w, device="cuda", generator=g) for _ in range(4)]
-        (dV,) = torch.autograd.grad(_grads(out), Vr, gs)
-        V64 = V.double().requires_grad_()
-        (d64,) = torch.autograd.grad(_grads(fs.reference.softargmax_confidence(V64, 0.5)), V64,
-                                     [x.double() for x in gs])
-        Vs = V.detach().float().requires_grad_()  # the reference in float32, dV rounded to the dtype
-        (dref,) = torch.autograd.grad(_grads(fs.reference.softargmax_confidence(Vs, 0.5)), Vs, gs)
-        row = {"dtype": str(dtype).replace("torch.", ""), "shape": str(shape)}
-        try:
-            for name, a, r, r64 in zip(NAMES, out, ref, ref64):
-                row[name] = tolerance_check(name, a, r, r64)
-            row["dV"] = tolerance_check("dV", dV, dref.to(dtype), d64)
-            row["ok"] = True
-        except AssertionError as e:
-            row["ok"] = False
-            row["error"] = str(e)
-        rows.append(row)
+        for kind in ("ordinary", "extreme"):
+            V = _fresh_V(shape, dtype, g, kind, device)
+            Vr = V.detach().requires_grad_()
+            out = fs.softargmax_confidence(Vr, 0.5)
+            gs = [torch.randn(B, h, w, device=device, generator=g) for _ in range(4)]
+            (dV,) = torch.autograd.grad(_grads(out), Vr, gs)
+            reps = testing.confidence_forward_reports(out, V, 0.5)
+            ref = fs.reference.softargmax_confidence(V, 0.5)
+            ref64 = fs.reference.softargmax_confidence(V.double(), 0.5)
+            dref = fs.reference.softargmax_confidence_backward(V, *_saved(ref), *gs, 0.5)
+            d64 = fs.reference.softargmax_confidence_backward(V.double(), *_saved(ref64), *[x.double() for x in gs],
+                                                              0.5)
+            reps["dV"] = testing.tolerance_report(dV, dref, d64, dims=(1,),
+                                                  scale=testing.confidence_dV_scale(V, ref64, gs, 0.5))
+            reps["dV_given_maps"] = testing.confidence_check(V, 0.5, seed=seed)["dV"]
+            rows.append(_report_row({"dtype": str(dtype).replace("torch.", ""), "kind": kind, "shape": str(shape),
+                                     "seed": seed}, reps))
+            print("correctness", rows[-1], flush=True)
+    return rows
+
+
+def _fresh_seed() -> int:
+    # from the OS: the global RNG may have been seeded by whatever ran before
+    return int.from_bytes(os.urandom(4), "little") >> 1
+
+
+def _saved(o):
+    return o.index, o.expectation, o.confidence, o.logsumexp
+
+
+def _report_row(row: dict, reps: dict) -> dict:
+    """One table row from tolerance reports: worst err/bound per output (ok: all <= 1, NaN
+    patterns equal), and what failed, where."""
+    for name, r in reps.items():
+        row[name] = round(r["worst_ratio"], 3) if r["nan_ok"] else "NaN pattern"
+    row["ok"] = all(r["ok"] for r in reps.values())
+    bad = {n: {k: r.get(k) for k in ("nan_out", "nan_ref", "worst_index", "worst_err", "worst_bound", "worst_out",
+                                      "worst_value")} for n, r in reps.items() if not r["ok"]}
+    if bad:
+        row["failed"] = bad
+    return row
+
+
+def check_adversarial(D: int = 272, seed=None, device="cuda") -> list[dict]:
+    """Issue 12's adversarial cases (fastsweep.testing.confidence_cases: masked prefixes on both
+    sides of every chunk boundary, ±big jumps between chunks, +inf/NaN responses, |V| up to 1e8)
+    with EVERY candidate tile of each kernel forced, in three dtypes: one row per (dtype, kernel,
+    tile). D = 272 puts chunk boundaries of all candidate BLOCK_D (16–128) inside the depth axis."""
+    from fastsweep.kernels import confidence as K
+
+    seed = _fresh_seed() if seed is None else seed
+    blocks = sorted({t["BLOCK_D"] for t in K._FWD_TILES + K._BWD_TILES})
+    rows = []
+    for dtype in (torch.float32, torch.float16, torch.bfloat16):
+        cases = testing.confidence_cases(D, blocks, dtype, device=device, seed=seed)
+        for kernel, tiles, other, names in (("fwd", K._FWD_TILES, K._BWD_TILES[0], testing.CONFIDENCE_NAMES),
+                                            ("bwd", K._BWD_TILES, K._FWD_TILES[0], ("dV",))):
+            for tile in tiles:
+                fwd_tile, bwd_tile = (tile, other) if kernel == "fwd" else (other, tile)
+                row = {"dtype": str(dtype).replace("torch.", ""), "kernel": kernel,
+                       "tile": f"{tile['BLOCK_P']}x{tile['BLOCK_D']}/{tile['num_warps']}w", "seed": seed}
+                reps = {}
+                try:
+                    with K._fwd.forcing(fwd_tile), K._bwd.forcing(bwd_tile):
+                        for case, V in cases.items():
+                            r = testing.confidence_check(V, 0.5, seed=seed)
+                            reps.update({f"{case}.{n}": r[n] for n in names})
+                    row = _report_row(row, reps)
+                    row = {k: v for k, v in row.items() if k in ("dtype", "kernel", "tile", "seed", "ok", "failed")}
+                    row["worst_ratio"] = round(max(r["worst_ratio"] for r in reps.values()), 3)
+                except Exception as e:  # noqa: BLE001 - a tile that does not compile is a finding, not a crash
+                    row.update(ok=False, error=f"{type(e).__name__}: {e}")
+                rows.append(row)
+                print("adversarial", row, flush=True)
     return rows
 
 
@@ -76,7 +150,7 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
         elem = Vs[0].element_size()
         pixels = B * H * W
         fwd_bytes = pixels * (D * elem + 6 * 4)
-        bwd_bytes = pixels * (2 * D * elem + 6 * 4)
+        bwd_bytes = pixels * (2 * D * elem + 8 * 4)
         # "triton" is the public function (eager calls take its thin autograd.Function path);
         # "op" is the same kernels through the registered torch.library op, as torch.compile sees it
         variants = {"triton": fs.softargmax_confidence, "op": _registered_op,
@@ -103,9 +177,18 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
             if name in ("triton", "compile"):
                 row[f"{name}_fb_peak_extra_MB"] = harness.peak_extra_bytes(fwd_bwd) / 1e6
         row["V_MB"] = Vs[0].numel() * elem / 1e6
-        # the copy ceiling at this size (a 40 MB copy does not reach the 2 GiB copy's rate)
-        dst = torch.empty_like(Vs[0])
-        t_copy = harness.graph_ms(lambda dst=dst, src=Vs[1]: dst.copy_(src))
+        row["V_in_L2"] = Vs[0].numel() * elem <= harness.l2_cache_bytes()
+        # the copy ceiling at this size (a 40 MB copy does not reach the 2 GiB copy's rate),
+        # rotated over n_rot source/destination pairs like the op's inputs: one 20 MB pair copied
+        # again and again stays in L2 (3709 GB/s, above HBM's peak)
+        dsts = [torch.empty_like(v) for v in Vs]
+        nxt_pair = harness.rotating(list(zip(Vs, dsts)))
+
+        def copy():
+            src, dst = nxt_pair()
+            dst.copy_(src)
+
+        t_copy = harness.graph_ms(copy)
         if t_copy:
             row["copy_same_size_GBs"] = 2 * Vs[0].numel() * elem / t_copy / 1e6
         row["triton_fwd_GBs"] = fwd_bytes / row["triton_fwd_ms"] / 1e6
@@ -122,35 +205,52 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
         row["fwd_x_eager"] = row["eager_fwd_ms"] / row["triton_fwd_ms"]
         rows.append(row)
         print("row", {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
-        del Vs, leaves, dst
+        del Vs, leaves, dsts
         torch.cuda.empty_cache()
     return rows
 
 
 COLUMNS = ["B", "D", "triton_fwd_ms", "op_fwd_ms", "compile_fwd_ms", "eager_fwd_ms", "fwd_x_compile", "triton_fb_ms",
            "op_fb_ms", "compile_fb_ms", "eager_fb_ms", "fb_x_compile", "triton_fb_peak_extra_MB", "V_MB"]
-GRAPH_COLUMNS = ["B", "D", "copy_same_size_GBs", "triton_fwd_graph_ms", "compile_fwd_graph_ms", "triton_fwd_graph_pct_copy",
+GRAPH_COLUMNS = ["B", "D", "V_in_L2", "copy_same_size_GBs", "triton_fwd_graph_ms", "compile_fwd_graph_ms", "triton_fwd_graph_pct_copy",
                  "fwd_graph_x_compile", "triton_fb_graph_ms", "compile_fb_graph_ms", "triton_fb_graph_pct_copy",
                  "fb_graph_x_compile"]
 
 
 SANITIZE_SNIPPET = """
-import torch, fastsweep as fs
+import math, torch, fastsweep as fs
 V = torch.randn(2, 37, 13, 29, device="cuda", requires_grad=True)
 o = fs.softargmax_confidence(V[:, :, :, 1:], 0.5)
 (o.index.sum() + o.confidence.sum() + o.entropy.sum()).backward()
 Vh = torch.randn(1, 96, 8, 40, device="cuda", dtype=torch.bfloat16, requires_grad=True)
 o = fs.softargmax_confidence(Vh.permute(0, 1, 3, 2), 0.5)
 (o.index.sum() + o.expectation.sum()).backward()
+# issue 12's paths: masked prefix, +inf/NaN, ±3e38 jumps (bfloat16), channels-last float16 (the
+# d_inner key), a batch of tiny images (folded grid), only g_entropy given
+X = torch.randn(3, 150, 5, 7, device="cuda") - 120
+X[:, :70] = -math.inf
+X[0, 100, 0, 0] = math.inf
+X[1, 3, 1, 1] = math.nan
+Xb = X.to(torch.bfloat16)
+Xb[2, :64, 2, 2], Xb[2, 64:, 2, 2] = -3e38, 3e38
+for T in (X, Xb, X.half().permute(0, 2, 3, 1).contiguous().permute(0, 3, 1, 2)):
+    T = T.detach().requires_grad_()
+    o = fs.softargmax_confidence(T, 0.5)
+    torch.autograd.grad([o.index, o.confidence], T, [torch.ones_like(o.index)] * 2)
+    torch.autograd.grad(fs.softargmax_confidence(T, 0.5).entropy.sum(), T)
+T = torch.randn(700, 11, 1, 3, device="cuda", requires_grad=True)
+fs.softargmax_confidence(T, 0.5).index.sum().backward()
 torch.cuda.synchronize()
 print("sanitize run done")
 """
 
+# bench/RESULTS.md runs 5–6 on the H100 (GPU time from CUDA-graph replays, ms): the timings a
+# change to the kernels must not make worse
+BASELINE_GRAPH_MS = {(1, 96): {"fwd": 0.0186, "fb": 0.0480}, (4, 96): {"fwd": 0.0630, "fb": 0.1753}}
+
 
 def profile_fwd_bwd(out_dir: str, B: int = 1) -> str:
     """Where host time goes in forward+backward at batch 1 (torch.profiler, CPU time)."""
-    import os
-
     V = torch.randn(B, 96, H, W, device="cuda", requires_grad=True)
     gs = [torch.randn(B, H, W, device="cuda") for _ in range(4)]
 
@@ -173,37 +273,59 @@ def profile_fwd_bwd(out_dir: str, B: int = 1) -> str:
 
 
 def gpu_section(ctx) -> dict:
-    """The GPU check's confidence section (bench/gpu_check.py)."""
+    """The GPU check's confidence section (bench/gpu_check.py): correctness per element on fresh
+    random data (three dtypes, ordinary and extreme pixels apart), the adversarial cases with
+    every candidate tile of both kernels forced, then the timings (all sizes, or batch 1 and 4
+    at D = 96 with ``ctx.quick``), compared with runs 5–6."""
     from fastsweep.kernels import confidence as _k
 
-    checks = check_correctness()
-    for r in checks:
-        print("correctness", r, flush=True)
+    result = {"card": harness.environment().get("card")}
+    result["correctness"] = check_correctness()
+    result["adversarial"] = check_adversarial()
     sizes = [(1, 96), (4, 96)] if ctx.quick else SIZES
-    rows = run(ctx.copy_gbs, sizes)
-    result = {"correctness": checks, "rows": rows, "profile_fb_b1": profile_fwd_bwd(ctx.out_dir)}
+    result["rows"] = run(ctx.copy_gbs, sizes)
+    for row in result["rows"]:
+        base = BASELINE_GRAPH_MS.get((row["B"], row["D"]))
+        for mode in ("fwd", "fb"):
+            t = row.get(f"triton_{mode}_graph_ms")
+            if base and t:
+                row[f"{mode}_graph_vs_run6"] = t / base[mode]
+    result["profile_fb_b1"] = profile_fwd_bwd(ctx.out_dir)
     result["chosen_configs"] = {name: {str(k): str(v) for k, v in t.cache.items()}
                                 for name, t in (("fwd", _k._fwd), ("bwd", _k._bwd))}
     return result
 
 
+ADVERSARIAL_COLUMNS = ["dtype", "kernel", "tile", "ok", "worst_ratio"]
+CORRECTNESS_COLUMNS = ["dtype", "kind", "ok", *testing.CONFIDENCE_NAMES, "dV", "dV_given_maps"]
+VS_BASELINE_COLUMNS = ["B", "D", "triton_fwd_graph_ms", "fwd_graph_vs_run6", "triton_fb_graph_ms", "fb_graph_vs_run6"]
+
+
 def summary(result: dict) -> str:
-    checks = result["correctness"]
-    lines = ["correctness: " + ("all ok" if all(r["ok"] for r in checks) else str([r for r in checks if not r["ok"]]))]
+    checks, adv = result["correctness"], result["adversarial"]
+    lines = ["correctness per element on fresh random data (worst err/bound per output; ok: all <= 1): "
+             + ("all ok" if all(r["ok"] for r in checks) else "FAILED " + str([r for r in checks if not r["ok"]]))]
+    lines.append(harness.table(checks, CORRECTNESS_COLUMNS))
+    lines.append("adversarial cases (masked prefixes, ±big jumps, +inf/NaN, |V| to 1e8), every candidate tile forced: "
+                 + ("all ok" if all(r["ok"] for r in adv) else "FAILED " + str([r for r in adv if not r["ok"]])))
+    lines.append(harness.table(adv, ADVERSARIAL_COLUMNS))
     lines += result["profile_fb_b1"].splitlines()[:16]
     for name, cfgs in result["chosen_configs"].items():
         lines += [f"  {name} {k}: {v}" for k, v in cfgs.items()]
     lines.append("softargmax_confidence (float32, H×W = 160×640; ms are do_bench medians, eager launches;"
                  " x = speed-up over torch.compile)")
     lines.append(harness.table(result["rows"], COLUMNS))
-    lines.append("the same, replayed from CUDA graphs (GPU time, launch overhead removed); % of copy bandwidth")
+    lines.append("the same, replayed from CUDA graphs (GPU time, launch overhead removed); % of copy bandwidth;"
+                 " V_in_L2: V fits in L2, the backward's re-read of V may hit it (L2-assisted %)")
     lines.append(harness.table(result["rows"], GRAPH_COLUMNS))
+    lines.append(f"GPU time against bench/RESULTS.md runs 5–6 (H100; this run: {result.get('card')}; > 1 = slower)")
+    lines.append(harness.table(result["rows"], VS_BASELINE_COLUMNS))
     return "\n".join(lines)
 
 
 if __name__ == "__main__":
     bw = harness.copy_bandwidth()
     print(f"copy bandwidth {bw:.0f} GB/s")
-    for r in check_correctness():
-        print(r)
+    check_correctness()
+    check_adversarial()
     print(harness.table(run(bw), COLUMNS))

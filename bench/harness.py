@@ -58,6 +58,12 @@ def copy_bandwidth(n_bytes: int = 2 * 2**30) -> float:
     return 2 * n * 4 / ms / 1e6
 
 
+def l2_cache_bytes() -> int:
+    """The current card's L2 size (50 MB on the H100): a working set below it is L2-assisted."""
+    p = torch.cuda.get_device_properties(torch.cuda.current_device())
+    return int(getattr(p, "L2_cache_size", 50 * 2**20))
+
+
 def peak_extra_bytes(fn) -> int:
     """Peak allocated bytes during ``fn()`` above what was allocated before it."""
     torch.cuda.synchronize()

@@ -18,10 +18,11 @@ __all__ = ["max_err", "tolerance_check", "tolerance_report", "REL_FLOOR", "confi
            "masked_prefixes",
            "confidence_forward_reports", "confidence_dV_scale"]
 
-# 16 float32 units: the online rescaling and reduction-order differences of a float32 kernel
-# against a float32 reference stay well inside it (measured under the interpreter: <= 4 units),
-# while a 1e-4 relative error at one pixel exceeds it 50-fold (tests/test_testing.py).
-REL_FLOOR = 16 * 2.0 ** -23
+# 32 float32 units of the element's scale: a float32 kernel's chunked online sums differ from the
+# reference's reduction order by up to 13 units (measured under the interpreter, whose tl.sum adds
+# the 128 rows of a BLOCK_D = 128 chunk one after another: d̂ at D = 272, logits at 1e8), while a
+# 1e-4 relative error at one pixel exceeds the floor 26-fold (tests/test_testing.py).
+REL_FLOOR = 32 * 2.0 ** -23
 
 
 def _abs_err(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -100,7 +101,7 @@ def tolerance_check(name, out, ref_same_dtype, ref64, rel_floor: float = REL_FLO
 
     twice the same-dtype reference's own error at that element, plus one unit in the last place
     of the output's dtype (float16/bfloat16 dV: two roundings of one float32 value may land on
-    neighbouring values), plus ``rel_floor`` (16 float32 units) of the element's own scale.
+    neighbouring values), plus ``rel_floor`` (32 float32 units) of the element's own scale.
 
     ``dims`` makes the rule per pixel instead: ``e_ref`` and ``s`` are the largest over those
     dimensions (e.g. ``dims=(1,)`` for dV ``(B, D, H, W)``: a pixel's D gradients share its

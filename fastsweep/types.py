@@ -14,7 +14,8 @@ class SoftArgmaxOutput(NamedTuple):
     ``index`` d̂ = Σ d·P_d, ``expectation`` v̂ = Σ V_d·P_d, ``confidence`` ĉ = σ(λ_v·v̂),
     ``entropy`` ĥ = −Σ P_d log P_d = ℓ − v̂, ``prob_at_index`` p̂ = P at d̂ (linear between ⌊d̂⌋
     and ⌈d̂⌉), ``logsumexp`` ℓ = log Σ exp V_d. ``prob_at_index`` and ``logsumexp`` are measures:
-    they carry no gradient.
+    they carry no gradient. A pixel with no finite distribution is NaN in every field (ℓ = −inf
+    where every hypothesis is −inf, NaN where a response is +inf or NaN).
     """
 
     index: torch.Tensor

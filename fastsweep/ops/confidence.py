@@ -1,4 +1,12 @@
-"""``fastsweep::softargmax_confidence``: SPEC §2.2 as one registered op with its own backward."""
+"""``fastsweep::softargmax_confidence``: SPEC §2.2 as one registered op with its own backward.
+
+Double backward (``create_graph=True``: gradient penalties, meta-gradients) is supported on both
+paths, the registered op and the thin eager one: under create_graph the backward is autograd
+through the pure-PyTorch reference, recomputed from V, so the gradient it returns is itself
+differentiable (the kernels' backward is a closed formula with no derivative of its own). An
+ordinary backward, compiled ones included (AOTAutograd traces without create_graph), runs the
+backward op.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +16,7 @@ import torch
 from torch import Tensor
 
 from fastsweep import _backend, _validate
+from fastsweep.ops._eager import plain_eager
 from fastsweep.reference import confidence as _ref
 from fastsweep.types import SoftArgmaxOutput
 
@@ -115,7 +124,7 @@ class _Eager(torch.autograd.Function):
     Same kernels, same saved tensors, same backward as ``fastsweep::softargmax_confidence``; it
     exists for host time alone: on the H100 machine custom_op's wrappers cost ~0.3 ms of host
     time per forward+backward (0.71 against 0.41 ms at batch 1, bench/RESULTS.md run 6), far more
-    than the 0.05 ms of GPU work. Only plain eager calls take it (:func:`_plain_eager`).
+    than the 0.05 ms of GPU work. Only plain eager calls take it (:func:`plain_eager`).
     """
 
     @staticmethod
@@ -131,14 +140,6 @@ class _Eager(torch.autograd.Function):
         return _backward_from_ctx(ctx, grads, _backward)
 
 
-def _plain_eager(V: Tensor) -> bool:
-    # Anything that traces or transforms (torch.compile, make_fx, FakeTensor, vmap/grad, tensor
-    # subclasses, dispatch modes) must see the registered op, which it knows how to handle.
-    return (type(V) is torch.Tensor and not torch.compiler.is_compiling()
-            and torch._C._len_torch_dispatch_stack() == 0
-            and not torch._C._are_functorch_transforms_active())
-
-
 def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
     """Soft-argmax, expectation, confidence, entropy and p̂ over the depth axis, fused.
 
@@ -150,7 +151,10 @@ def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
     Returns:
         :class:`~fastsweep.types.SoftArgmaxOutput` ``(index, expectation, confidence, entropy,
         prob_at_index, logsumexp)``, each ``(B, H, W)`` float32. Gradients flow to V from index,
-        expectation, confidence and entropy; a pixel whose every hypothesis is ``−inf`` gives NaN.
+        expectation, confidence and entropy, to any order (see the module docstring). A pixel
+        whose every hypothesis is ``−inf`` gives NaN (ℓ = −inf) and NaN dV; a pixel with a
+        ``+inf`` or NaN response (a float16 overflow) gives NaN in all six outputs and in dV;
+        finite logits of any size (±3e38 included) give finite results.
 
     Example::
 
@@ -160,6 +164,6 @@ def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
         torch.Size([2, 160, 640])
     """
     V = _validate.confidence_args(V)
-    if _plain_eager(V):
+    if plain_eager(V):
         return SoftArgmaxOutput(*_Eager.apply(V, float(lambda_v)))
     return SoftArgmaxOutput(*_op(V, float(lambda_v)))
