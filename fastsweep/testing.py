@@ -214,14 +214,15 @@ def confidence_forward_reports(out, V: torch.Tensor, lambda_v: float = 0.5) -> d
     well (2.5 ulp of d̂ = 17.9 is 3.6e-6 of p̂ = 0.69, five times the reference's own error).
     """
     from fastsweep import reference
-    from fastsweep.reference.confidence import prob_at, probabilities
+    from fastsweep.reference.confidence import prob_at
 
     ref = reference.softargmax_confidence(V, lambda_v)
     ref64 = reference.softargmax_confidence(V.double(), lambda_v)
     reps = {n: tolerance_report(a, r, r64) for n, a, r, r64 in zip(CONFIDENCE_NAMES, out, ref, ref64)}
     idx = out[0].detach()
-    reps["prob_at_index"] = tolerance_report(out[4], prob_at(probabilities(V), idx.to(ref.index.dtype)),
-                                             prob_at(probabilities(V.double()), idx.double()))
+    # P from torch.softmax, a peer of the reference's own
+    reps["prob_at_index"] = tolerance_report(out[4], prob_at(torch.softmax(V.float(), 1), idx),
+                                             prob_at(torch.softmax(V.double(), 1), idx.double()))
     return reps
 
 
@@ -263,10 +264,9 @@ def confidence_dV_scale(V, out64, grads, lambda_v: float = 0.5) -> torch.Tensor:
     float64 reference's outputs; ``grads``: g_d, g_v, g_c, g_h ``(B, H, W)`` (None: zero).
     """
     from fastsweep import reference
-    from fastsweep.reference.confidence import probabilities
 
     X = V.double()
-    P = probabilities(X)
+    P = torch.softmax(X, 1)
     z = torch.zeros_like(out64.index)
     gd, gv, gc, gh = (z if g is None else g.double()[:, None] for g in grads)
     gd, gv, gc, gh = (g if g.ndim == 4 else g[:, None] for g in (gd, gv, gc, gh))

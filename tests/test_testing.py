@@ -54,10 +54,26 @@ def test_one_pixel_error_of_1e4_relative_fails(kind, which):
     tolerance_check(name, a, r, r64)  # passes as computed
     bad = a.clone()
     bad[PIXEL] += 1e-4 * r64[PIXEL].abs()
-    # the old whole-tensor rule accepted this: twice the reference's largest error (the flat pixel's)
-    # plus a floor at the largest value exceeds 1e-4 of this pixel's value for the larger outputs
+    # (the old whole-tensor bound, twice the reference's largest error plus a floor at the largest
+    # value, accepted this for the expectation: the flat 1e4 pixel's rounding excused it)
     with pytest.raises(AssertionError, match=rf"{name}: error .* at \(0, 2, 6\)"):
         tolerance_check(name, bad, r, r64)
+
+
+def test_one_bad_reference_pixel_excuses_no_other():
+    """The issue's case: the float32 reference off by 1.0 at one (extreme) pixel let an entropy
+    error of 1.0 pass at an ordinary one. Per element, each pixel has its own allowance."""
+    out, ref, ref64 = realistic("float32 peer")
+    r = ref[3].clone()
+    r[0, 0, 0] += 1.0  # the reference's own error at another pixel
+    tolerance_check("entropy", out[3], r, ref64[3])
+    bad = out[3].clone()
+    bad[PIXEL] += 1e-4 * ref64[3][PIXEL]
+    with pytest.raises(AssertionError, match=r"entropy: error .* at \(0, 2, 6\)"):
+        tolerance_check("entropy", bad, r, ref64[3])
+    worse = out[3].clone()
+    worse[0, 0, 0] += 1.9  # within twice the reference's error there
+    tolerance_check("entropy", worse, r, ref64[3])
 
 
 def test_per_pixel_rule_for_a_volume():
