@@ -176,13 +176,13 @@ def test_registered_op_gradcheck_opcheck_compile():
 def test_compiled_backward_is_the_backward_op():
     """The differentiable fallback (create_graph=True) must not leak into ordinary training:
     AOTAutograd traces the backward without create_graph, so it records the backward op."""
-    from functorch.compile import aot_function
+    from functorch.compile import aot_function, make_boxed_func
 
     graphs = []
 
     def keep(gm, _):
         graphs.append(gm.code)
-        return gm
+        return make_boxed_func(gm.forward)
 
     f = aot_function(lambda x: fs.softargmax_confidence(x, 0.5).entropy, fw_compiler=keep, bw_compiler=keep)
     f(torch.randn(1, 5, 2, 3, requires_grad=True)).sum().backward()
