@@ -507,6 +507,7 @@ def test_backend_switch_runs_triton_through_the_op(monkeypatch):
 
 
 @requires_triton
+@pytest.mark.filterwarnings("ignore:Input #0 requires gradient and is not a double")  # float32 on purpose
 def test_triton_gradcheck_float32(monkeypatch):
     """The float64 gradcheck's twin through the Triton backend: float32 finite differences of the
     kernel's own forward against its backward (float32 needs eps 1e-2 and a 1e-2 tolerance)."""
