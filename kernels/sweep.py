@@ -241,8 +241,22 @@ def _tap_offset(iu, iv, du: tl.constexpr, dv: tl.constexpr, h, w, s_h, s_w):
 
 @triton.jit
 def _gather_tap(F, rows, mrows, off, m, wgt):
-    f = tl.load(F + rows[:, :, None] + off[None, None, :], mask=mrows[:, :, None] & m[None, None, :], other=0.0)
-    return f.to(tl.float32) * wgt[None, None, :]
+    # tiles are (pixels × rows), pixels first: with no provable contiguity either way (channel-
+    # first features), Triton puts the lanes along the first axis, neighbouring pixels. The
+    # offset stays a clamped multiple of the strides (a sentinel would hide the alignment that
+    # lets channels-last rows load as vectors); the mask says inside or not.
+    f = tl.load(F + off[:, None] + rows[None, :], mask=m[:, None] & mrows[None, :], other=0.0)
+    return f.to(tl.float32) * wgt[:, None]
+
+
+@triton.jit
+def _row_tile(BLOCK_B: tl.constexpr, BLOCK_C: tl.constexpr):
+    # a tile's rows are (batch, channel) pairs, channel fastest: with a unit channel stride
+    # (channels-last features) a row block is contiguous in memory
+    r = tl.arange(0, BLOCK_B * BLOCK_C)
+    if BLOCK_B == 1:  # keeps the channel offsets provably contiguous (vector loads)
+        return tl.zeros_like(r).to(tl.int64), r.to(tl.int64)
+    return (r // BLOCK_C).to(tl.int64), (r % BLOCK_C).to(tl.int64)
 
 
 @triton.jit
@@ -272,8 +286,7 @@ def _sweep_fwd_kernel(
     g = kg // K
     pix, mask_p, d0, d1 = _point_tile(HW, N, BLOCK_P, BLOCK_D)
     CAM = CAMS + k * NPARAM
-    ob = tl.arange(0, BLOCK_B).to(tl.int64)
-    oc = tl.arange(0, BLOCK_C).to(tl.int64)
+    ob, oc = _row_tile(BLOCK_B, BLOCK_C)
     for i in range(d0, d1):
         u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, (kg * N + i) * HW + pix, pix, mask_p, RIG, COORD64,
                        NCOEF)
@@ -287,28 +300,29 @@ def _sweep_fwd_kernel(
             b = g * BPG + bb
             for c0 in range(0, C, BLOCK_C):
                 cc = c0 + oc
-                mrows = (bb < BPG)[:, None] & (cc < C)[None, :]
-                rows = b[:, None] * s_b + k * s_k + cc[None, :] * s_c
+                mrows = (bb < BPG) & (cc < C)
+                rows = b * s_b + k * s_k + cc * s_c
                 acc = _gather_tap(F, rows, mrows, o00, m00, w00)
                 acc += _gather_tap(F, rows, mrows, o01, m01, w01)
                 acc += _gather_tap(F, rows, mrows, o10, m10, w10)
                 acc += _gather_tap(F, rows, mrows, o11, m11, w11)
-                dst = (((b[:, None] * K + k) * C + cc[None, :]) * N + i) * HW
-                tl.store(OUT + dst[:, :, None] + pix[None, None, :], acc.to(OUT.dtype.element_ty),
-                         mask=mrows[:, :, None] & mask_p[None, None, :])
+                dst = (((b * K + k) * C + cc) * N + i) * HW
+                tl.store(OUT + pix[:, None] + dst[None, :], acc.to(OUT.dtype.element_ty),
+                         mask=mask_p[:, None] & mrows[None, :])
 
 
 # ---- backward, atomic --------------------------------------------------------------------------
 
 
 @triton.jit
-def _run_add(ACC, arow, mc, cur, acc, new, wgt, gr):
-    # the slot moved to another feature pixel: add what it summed for the previous one
-    moved = new != cur
-    tl.atomic_add(ACC + arow[:, None] + cur[None, :], acc, mask=mc[:, None] & (moved & (cur >= 0))[None, :],
-                  sem="relaxed")
-    contrib = wgt[None, :] * gr
-    return new, tl.where(moved[None, :], contrib, acc + contrib)
+def _run_add(ACC, arow, mc, cur, live, acc, new, new_live, wgt, gr):
+    # a slot that moves to another feature pixel adds what it summed for the previous one. The
+    # offsets stay clamped multiples of the strides (alignment: channels-last accumulators take
+    # vector atomics); `live` says whether the slot's pixel lies inside the map.
+    moved = (new != cur) | (new_live != live)
+    tl.atomic_add(ACC + cur[:, None] + arow[None, :], acc, mask=(moved & live)[:, None] & mc[None, :], sem="relaxed")
+    contrib = wgt[:, None] * gr
+    return new, new_live, tl.where(moved[:, None], contrib, acc + contrib)
 
 
 @triton.jit
@@ -338,13 +352,12 @@ def _sweep_bwd_atomic_kernel(
     mc = cc < C
     grow = b * g_b + (k * C + cc) * g_c
     arow = b * a_b + k * a_k + cc * a_c
-    m2 = mc[:, None] & mask_p[None, :]
-    none = tl.full([BLOCK_P], -1, tl.int64)
-    cur0 = none
-    cur1 = none
-    cur2 = none
-    cur3 = none
-    acc0 = tl.zeros([BLOCK_C, BLOCK_P], tl.float32)
+    m2 = mask_p[:, None] & mc[None, :]
+    off0 = tl.zeros([BLOCK_P], tl.int64)
+    dead = off0 != off0
+    cur0, cur1, cur2, cur3 = off0, off0, off0, off0
+    live0, live1, live2, live3 = dead, dead, dead, dead
+    acc0 = tl.zeros([BLOCK_P, BLOCK_C], tl.float32)
     acc1 = acc0
     acc2 = acc0
     acc3 = acc0
@@ -352,21 +365,21 @@ def _sweep_bwd_atomic_kernel(
         u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, (kg * N + i) * HW + pix, pix, mask_p, RIG, COORD64,
                        NCOEF)
         iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
-        gr = tl.load(GRAD + grow[:, None] + (i * g_n + gpix)[None, :], mask=m2, other=0.0).to(tl.float32)
-        cur0, acc0 = _run_add(ACC, arow, mc, cur0, acc0,
-                              tl.where(m00 & mask_p, _tap_offset(iu, iv, 0, 0, h, w, a_h, a_w), -1), w00, gr)
-        cur1, acc1 = _run_add(ACC, arow, mc, cur1, acc1,
-                              tl.where(m01 & mask_p, _tap_offset(iu, iv, 1, 0, h, w, a_h, a_w), -1), w01, gr)
-        cur2, acc2 = _run_add(ACC, arow, mc, cur2, acc2,
-                              tl.where(m10 & mask_p, _tap_offset(iu, iv, 0, 1, h, w, a_h, a_w), -1), w10, gr)
-        cur3, acc3 = _run_add(ACC, arow, mc, cur3, acc3,
-                              tl.where(m11 & mask_p, _tap_offset(iu, iv, 1, 1, h, w, a_h, a_w), -1), w11, gr)
+        gr = tl.load(GRAD + (i * g_n + gpix)[:, None] + grow[None, :], mask=m2, other=0.0).to(tl.float32)
+        cur0, live0, acc0 = _run_add(ACC, arow, mc, cur0, live0, acc0, _tap_offset(iu, iv, 0, 0, h, w, a_h, a_w),
+                                     m00 & mask_p, w00, gr)
+        cur1, live1, acc1 = _run_add(ACC, arow, mc, cur1, live1, acc1, _tap_offset(iu, iv, 1, 0, h, w, a_h, a_w),
+                                     m01 & mask_p, w01, gr)
+        cur2, live2, acc2 = _run_add(ACC, arow, mc, cur2, live2, acc2, _tap_offset(iu, iv, 0, 1, h, w, a_h, a_w),
+                                     m10 & mask_p, w10, gr)
+        cur3, live3, acc3 = _run_add(ACC, arow, mc, cur3, live3, acc3, _tap_offset(iu, iv, 1, 1, h, w, a_h, a_w),
+                                     m11 & mask_p, w11, gr)
     zw = tl.zeros([BLOCK_P], tl.float32)
-    zero = tl.zeros([BLOCK_C, BLOCK_P], tl.float32)
-    _run_add(ACC, arow, mc, cur0, acc0, none, zw, zero)
-    _run_add(ACC, arow, mc, cur1, acc1, none, zw, zero)
-    _run_add(ACC, arow, mc, cur2, acc2, none, zw, zero)
-    _run_add(ACC, arow, mc, cur3, acc3, none, zw, zero)
+    zero = tl.zeros([BLOCK_P, BLOCK_C], tl.float32)
+    _run_add(ACC, arow, mc, cur0, live0, acc0, off0, dead, zw, zero)
+    _run_add(ACC, arow, mc, cur1, live1, acc1, off0, dead, zw, zero)
+    _run_add(ACC, arow, mc, cur2, live2, acc2, off0, dead, zw, zero)
+    _run_add(ACC, arow, mc, cur3, live3, acc3, off0, dead, zw, zero)
 
 
 # ---- backward, inverse map + gather (deterministic) --------------------------------------------
@@ -421,16 +434,15 @@ def _sweep_bwd_gather_kernel(
     n_max = tl.max(cnt, 0)
     dst = (offs // w) * t_h + (offs % w) * t_w
     CAM = CAMS + k * NPARAM
-    ob = tl.arange(0, BLOCK_B).to(tl.int64)
-    oc = tl.arange(0, BLOCK_C).to(tl.int64)
+    ob, oc = _row_tile(BLOCK_B, BLOCK_C)
     for b0 in range(0, BPG, BLOCK_B):
         bb = b0 + ob
         b = g * BPG + bb
         for c0 in range(0, C, BLOCK_C):
             cc = c0 + oc
-            mrows = (bb < BPG)[:, None] & (cc < C)[None, :]
-            grow = b[:, None] * g_b + (k * C + cc[None, :]) * g_c
-            acc = tl.zeros([BLOCK_B, BLOCK_C, BLOCK_J], tl.float32)
+            mrows = (bb < BPG) & (cc < C)
+            grow = b * g_b + (k * C + cc) * g_c
+            acc = tl.zeros([BLOCK_J, BLOCK_B * BLOCK_C], tl.float32)
             for e in range(0, n_max):
                 me = mj & (e < cnt)
                 ent = tl.load(ENT + start + e, mask=me, other=0).to(tl.int64)
@@ -446,12 +458,10 @@ def _sweep_bwd_gather_kernel(
                 iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
                 wgt = tl.where(tap == 0, w00, tl.where(tap == 1, w01, tl.where(tap == 2, w10, w11)))
                 goff = i * g_n + (pix // W) * g_h + (pix % W) * g_w
-                gr = tl.load(GRAD + grow[:, :, None] + goff[None, None, :], mask=mrows[:, :, None] & me[None, None, :],
-                             other=0.0)
-                acc += wgt[None, None, :] * gr.to(tl.float32)
-            rows = b[:, None] * t_b + k * t_k + cc[None, :] * t_c
-            tl.store(DF + rows[:, :, None] + dst[None, None, :], acc.to(DF.dtype.element_ty),
-                     mask=mrows[:, :, None] & mj[None, None, :])
+                gr = tl.load(GRAD + goff[:, None] + grow[None, :], mask=me[:, None] & mrows[None, :], other=0.0)
+                acc += wgt[:, None] * gr.to(tl.float32)
+            rows = b * t_b + k * t_k + cc * t_c
+            tl.store(DF + dst[:, None] + rows[None, :], acc.to(DF.dtype.element_ty), mask=mj[:, None] & mrows[None, :])
 
 
 @triton.jit
@@ -477,17 +487,23 @@ def _tiles(names, rows):
     return [dict(zip(names, r)) for r in rows]
 
 
-# Candidates for the H100 (bench/tune_sweep.py sweeps more). Forward: a tile of pixels × all
-# channels of one batch at a time (BLOCK_B = 1) or 4 batches × 16 channels (the B = 4, C = 16
-# size); BLOCK_D spheres per program for L1 reuse of the taps.
+# Candidates (bench/tune_sweep.py --compile builds them all for sm_90: no failures, at most 8
+# bytes of stack). Tiles are
+# (pixels × rows) with BLOCK_P = 32·num_warps or more: each thread then owns whole pixels, and
+# Triton keeps the per-pixel coordinates (the float64 projection in mode b) in their own layout,
+# computed once per pixel (PTX: one sqrt.rn.f64 per thread), instead of recomputing them on every
+# lane of a channel tile (16 per thread at BLOCK_P = 64 on 4 warps). Rows (batch × channel
+# blocks) of 4–16 keep the 64-bit tap addresses in registers (32 rows: 255 registers + spills).
+# Forward: BLOCK_D spheres per program, whose taps re-read from L1.
 _FWD_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_P", "BLOCK_D", "num_warps"), [
-    (1, 32, 64, 4, 4), (1, 32, 128, 2, 4), (1, 16, 128, 4, 4), (1, 32, 32, 8, 2), (4, 16, 64, 2, 8),
-    (1, 64, 64, 2, 8), (2, 16, 64, 4, 4)])
-# Atomic backward: BLOCK_D is the run length over which a slot's sum is kept before adding it.
+    (1, 8, 128, 4, 4), (1, 16, 128, 4, 4), (1, 8, 128, 8, 4), (1, 4, 128, 4, 4), (1, 8, 256, 4, 8),
+    (2, 8, 128, 4, 4), (4, 4, 128, 2, 4)])
+# Atomic backward: BLOCK_D is the run over which a slot's sum is kept before it is added (1: a
+# plain scatter, the baseline of the run-length idea).
 _BWD_ATOMIC_TILES = _tiles(("BLOCK_C", "BLOCK_P", "BLOCK_D", "num_warps"), [
-    (32, 64, 8, 4), (32, 64, 16, 4), (16, 128, 8, 4), (32, 32, 16, 4), (32, 64, 1, 4), (16, 64, 48, 4)])
+    (8, 128, 8, 4), (16, 128, 8, 4), (8, 128, 16, 4), (4, 128, 16, 4), (8, 128, 1, 4), (8, 256, 8, 8)])
 _BWD_GATHER_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_J", "num_warps"), [
-    (1, 32, 32, 4), (1, 32, 64, 4), (1, 16, 64, 4), (4, 16, 32, 4), (2, 16, 64, 4), (1, 32, 16, 2)])
+    (1, 8, 128, 4), (1, 16, 128, 4), (4, 4, 128, 4), (2, 8, 128, 4), (1, 8, 64, 2), (1, 16, 256, 8)])
 _POINT_TILES = _tiles(("BLOCK_P", "BLOCK_D", "num_warps"), [(128, 4, 4), (256, 2, 4)])
 # Under the interpreter small tiles make the tests cross tile, chunk and channel-block edges.
 _fwd = Tuned(_sweep_fwd_kernel, _FWD_TILES, {"BLOCK_B": 2, "BLOCK_C": 2, "BLOCK_P": 16, "BLOCK_D": 2})
