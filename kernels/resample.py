@@ -237,14 +237,15 @@ def _bwd_level(
     C, Di, Hi, Wi, coff,
     R: tl.constexpr,  # reduction
     RP: tl.constexpr,  # R rounded up to a power of two
-    BX: tl.constexpr,  # voxel columns per program
     WRAP: tl.constexpr,
     IG: tl.constexpr,
     OFF_T: tl.constexpr,
+    BLOCK_PIX: tl.constexpr,
     BLOCK_C: tl.constexpr,
     BLOCK_D: tl.constexpr,
     BLOCK_Z: tl.constexpr,
 ):
+    BX: tl.constexpr = BLOCK_PIX // RP if BLOCK_PIX >= RP else 1  # voxel columns per program
     POW2: tl.constexpr = R == RP
     n_xt = tl.cdiv(Wi, BX)
     n_cb = tl.cdiv(C, BLOCK_C)
@@ -338,6 +339,13 @@ def _bwd_level(
                  mask=m_cols & (outside & (d < Di)[:, None])[None, :, :])
 
 
+@triton.jit
+def _bwd_programs(B, C, Hi, Wi, RP: tl.constexpr, BLOCK_PIX: tl.constexpr, BLOCK_C: tl.constexpr):
+    # as _bwd_level decomposes its program id (and the launcher's grid counts them)
+    BX: tl.constexpr = BLOCK_PIX // RP if BLOCK_PIX >= RP else 1
+    return B * Hi * tl.cdiv(C, BLOCK_C) * tl.cdiv(Wi, BX)
+
+
 @triton.jit(do_not_specialize=["B"])  # batch 1 and 4 share one binary
 def _resample_bwd_kernel(
     GRAD, g_b, g_c, g_h, g_w,  # *dtype: incoming gradient (B, C_tot, H, W), any strides
@@ -363,28 +371,28 @@ def _resample_bwd_kernel(
     # grid = every level's (column tile, row, channel block, batch) programs, level after level;
     # the launcher puts the levels with the widest windows (the longest programs) first
     pid = tl.program_id(0)
-    e0 = B * H0 * tl.cdiv(C0, BLOCK_C) * tl.cdiv(W0, BLOCK_PIX // RP0 if BLOCK_PIX >= RP0 else 1)
+    e0 = _bwd_programs(B, C0, H0, W0, RP0, BLOCK_PIX, BLOCK_C)
     if pid < e0:
         _bwd_level(pid, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
                    V0, S0b, S0c, S0d, S0h, S0w, G0, T0b, T0c, T0d, T0h, T0w, C0, D0, H0, W0, O0,
-                   R0, RP0, BLOCK_PIX // RP0 if BLOCK_PIX >= RP0 else 1, WRAP, IG, OFF_T, BLOCK_C, BLOCK_D, BLOCK_Z)
+                   R0, RP0, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
     if NUM_LEVELS > 1:
-        e1 = e0 + B * H1 * tl.cdiv(C1, BLOCK_C) * tl.cdiv(W1, BLOCK_PIX // RP1 if BLOCK_PIX >= RP1 else 1)
+        e1 = e0 + _bwd_programs(B, C1, H1, W1, RP1, BLOCK_PIX, BLOCK_C)
         if (pid >= e0) & (pid < e1):
             _bwd_level(pid - e0, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
                        V1, S1b, S1c, S1d, S1h, S1w, G1, T1b, T1c, T1d, T1h, T1w, C1, D1, H1, W1, O1,
-                       R1, RP1, BLOCK_PIX // RP1 if BLOCK_PIX >= RP1 else 1, WRAP, IG, OFF_T, BLOCK_C, BLOCK_D, BLOCK_Z)
+                       R1, RP1, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
         if NUM_LEVELS > 2:
-            e2 = e1 + B * H2 * tl.cdiv(C2, BLOCK_C) * tl.cdiv(W2, BLOCK_PIX // RP2 if BLOCK_PIX >= RP2 else 1)
+            e2 = e1 + _bwd_programs(B, C2, H2, W2, RP2, BLOCK_PIX, BLOCK_C)
             if (pid >= e1) & (pid < e2):
                 _bwd_level(pid - e1, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
                            V2, S2b, S2c, S2d, S2h, S2w, G2, T2b, T2c, T2d, T2h, T2w, C2, D2, H2, W2, O2,
-                           R2, RP2, BLOCK_PIX // RP2 if BLOCK_PIX >= RP2 else 1, WRAP, IG, OFF_T, BLOCK_C, BLOCK_D, BLOCK_Z)
+                           R2, RP2, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
             if NUM_LEVELS > 3:
                 if pid >= e2:
                     _bwd_level(pid - e2, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
                                V3, S3b, S3c, S3d, S3h, S3w, G3, T3b, T3c, T3d, T3h, T3w, C3, D3, H3, W3, O3,
-                               R3, RP3, BLOCK_PIX // RP3 if BLOCK_PIX >= RP3 else 1, WRAP, IG, OFF_T, BLOCK_C, BLOCK_D, BLOCK_Z)
+                               R3, RP3, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
 
 
 # ---- backward: the index gradient per pixel (deterministic) -----------------------------------
@@ -508,8 +516,11 @@ _ig = Tuned(_resample_index_grad_kernel, _IG_TILES, _INTERPRET_IG)
 KERNEL_DTYPES = (torch.float16, torch.bfloat16, torch.float32)
 INDEX_GRAD_MODES = ("fused", "separate")
 # How the non-deterministic path gets the index gradient; the GPU check times both
-# (bench/bench_resample.py) and this holds the faster.
-DEFAULT_INDEX_GRAD = "fused"
+# (bench/bench_resample.py) and this holds the faster. "separate" until measured: in the sm_90
+# build the fused pass costs ~290 instructions per window row for 8 channels of a pixel-column
+# pair (every pixel is visited by its 2×2 columns) plus an atomic per pixel, column and channel
+# block, against ~38 per pixel and channel for the per-pixel kernel.
+DEFAULT_INDEX_GRAD = "separate"
 
 
 def _next_pow2(n: int) -> int:
