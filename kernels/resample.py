@@ -23,8 +23,9 @@ share to a float32 map with atomics: fast, order-dependent) or a per-pixel kerne
 (``_resample_index_grad_kernel``) that re-reads the incoming gradient and the taps and writes
 each pixel once (deterministic; used whenever ``torch.are_deterministic_algorithms_enabled()``).
 
-All memory offsets are int64 (volumes and outputs past 2³¹ elements index correctly); pixel
-counts per image (``H·W``) must stay below 2³¹.
+Offsets are int32 when every element offset of every tensor of the call fits in 31 bits (one
+instruction per address) and int64 otherwise (``OFF_T``, chosen by the launchers), so tensors
+past 2³¹ elements index correctly; pixel counts per image (``H·W``) must stay below 2³¹.
 """
 
 from __future__ import annotations
@@ -587,9 +588,16 @@ def _strides(t: torch.Tensor) -> tuple:
 
 def _offset_type(*tensors):
     """tl.int32 when every element offset of every tensor fits in 31 bits (cheaper addressing:
-    one instruction per load), else tl.int64."""
-    top = max(sum((n - 1) * st for n, st in zip(t.shape, _strides(t)) if n > 0) for t in tensors if t is not None)
+    one instruction per load), else tl.int64. The margin of _STEP_ROWS channel strides (axis 1)
+    covers the kernels' pointer steps, BLOCK_C channels at a time, which may pass the end once."""
+    top = max(sum((n - 1) * st for n, st in zip(t.shape, _strides(t)) if n > 0) + _STEP_ROWS * t.stride(1)
+              for t in tensors if t is not None)
     return tl.int32 if top < _INT32_OFFSETS_BELOW else tl.int64
+
+
+_STEP_ROWS = 64
+assert all(cfg["BLOCK_C"] <= _STEP_ROWS for cfg in (*_FWD_TILES, *_BWD_TILES, *_IG_TILES, _INTERPRET_FWD,
+                                                    _INTERPRET_BWD, _INTERPRET_IG))
 
 
 _INT32_OFFSETS_BELOW = 2**31  # the tests lower it to run the int64 path on small tensors

@@ -429,6 +429,21 @@ def test_backend_switch_and_eager_path_equal_the_registered_op(monkeypatch):
 
 
 @requires_triton
+def test_triton_opcheck_both_ops(monkeypatch):
+    """The registered forward and backward ops on the Triton kernels: schema, fake kernels
+    (shapes and strides of every output), autograd registration, AOT dispatch."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    vols = [torch.randn(1, 2, 6, 4, 8, device=device(), requires_grad=True),
+            torch.randn(1, 3, 3, 2, 4, device=device()).contiguous(memory_format=torch.channels_last_3d)]
+    vols[1].requires_grad_()
+    idx = (torch.rand(1, 4, 8, device=device()) * 5).requires_grad_()
+    torch.library.opcheck(torch.ops.fastsweep.resample.default, (vols, idx, [1, 2], True))
+    g = torch.randn(1, 5, 4, 8, device=device())
+    torch.library.opcheck(torch.ops.fastsweep.resample_backward.default,
+                          (g, [v.detach() for v in vols], idx.detach(), [1, 2], False, [True, False], True))
+
+
+@requires_triton
 def test_triton_compile_fullgraph(monkeypatch):
     monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
     B, D, H, W = 1, 8, 4, 8
