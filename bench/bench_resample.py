@@ -53,12 +53,19 @@ def _reductions(levels=None):
 
 
 def smooth_index(B: int, seed: int, h=None, w=None, d=None) -> torch.Tensor:
-    """(B, h, w) float32 over [0, d − 1]: a 6 × 24 grid of uniform noise, bicubic up-sampled (a
-    feature every ~27 pixels), stretched to the full range per image."""
+    """(B, h, w) float32 over [0, d − 1]: uniform noise on a coarse grid (6 rows, a cell every
+    32 columns), bicubic up-sampled, periodic across the panorama's seam like a real prediction,
+    stretched to the full range per image."""
     h, w, d = h or H, w or W, d or D
     g = torch.Generator(device=DEVICE).manual_seed(seed)
-    coarse = torch.rand(B, 1, 6, 24, generator=g, device=DEVICE)
-    idx = F.interpolate(coarse, size=(h, w), mode="bicubic", align_corners=False)[:, 0]
+    cells = max(w // 32, 4)
+    coarse = torch.rand(B, 1, 6, cells, generator=g, device=DEVICE)
+    pad = 2  # cells of wrap on each side, so the bicubic kernel sees across the seam
+    coarse = torch.cat([coarse[..., -pad:], coarse, coarse[..., :pad]], -1)
+    cell = w / cells
+    wide = F.interpolate(coarse, size=(h, round(cell * (cells + 2 * pad))), mode="bicubic", align_corners=False)
+    x0 = round(cell * pad)
+    idx = wide[:, 0, :, x0:x0 + w]
     lo = idx.amin(dim=(1, 2), keepdim=True)
     hi = idx.amax(dim=(1, 2), keepdim=True)
     return ((idx - lo) / (hi - lo) * (d - 1)).contiguous()

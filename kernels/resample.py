@@ -496,10 +496,12 @@ def _tiles(names, rows):
 _FWD_TILES = _tiles(("BLOCK_P", "BLOCK_C", "num_warps"),
                     [(32, 8, 2), (64, 8, 4), (32, 16, 4), (32, 16, 2), (32, 32, 4), (128, 16, 8)])
 # The accumulator holds BLOCK_C·BLOCK_D·2·BLOCK_PIX floats: 32 or 64 per thread here (about 4 or
-# 3 instructions per accumulated value in the sm_90 build, 96–204 registers, no spills).
+# 3 instructions per accumulated value in the sm_90 build, 96–204 registers, no spills). BLOCK_D
+# 8 takes the benchmark's smooth map in one chunk per column tile (bands of 4–5 depths, up to 9),
+# 4 in two, at half the channels per thread.
 _BWD_TILES = _tiles(("BLOCK_PIX", "BLOCK_C", "BLOCK_D", "BLOCK_Z", "num_warps"),
                     [(64, 8, 4, 16, 4), (32, 8, 4, 16, 2), (64, 16, 4, 16, 4), (64, 8, 2, 16, 4),
-                     (64, 4, 4, 16, 4)])
+                     (64, 4, 4, 16, 4), (64, 4, 8, 16, 4), (64, 8, 8, 16, 8)])
 _IG_TILES = _tiles(("BLOCK_P", "BLOCK_C", "num_warps"), [(32, 8, 2), (64, 8, 4), (32, 16, 4), (32, 16, 2)])
 # Small tiles under the interpreter, so the tests' tiny shapes cross several tiles, channel
 # blocks, band chunks and zero chunks.
