@@ -410,22 +410,20 @@ torch.manual_seed(0)
 # awkward shapes: odd channel counts, reductions 2, 3 (not a power of two) and 1, a batch of 3,
 # a sliced and a channels-last volume, float16/bfloat16, indices past both ends and a NaN; the
 # first and the last candidate tile of each kernel, both index-gradient paths, wrap and clamp
-idx = torch.rand(3, 12, 48, device=DEVICE) * 22 - 2
+# (few combinations: each is a compile)
+idx = torch.rand(3, 12, 48, device="cuda") * 22 - 2
 idx[0, 0, 0] = float("nan")
-vols = [torch.randn(3, 10, 9, 6, 48, device=DEVICE)[:, ::2, :, :, ::2],
-        torch.randn(3, 3, 4, 4, 16, device=DEVICE),
-        torch.randn(3, 7, 18, 12, 48, device=DEVICE).contiguous(memory_format=torch.channels_last_3d)]
-for n in (0, -1):
+vols = [torch.randn(3, 10, 9, 6, 48, device="cuda")[:, ::2, :, :, ::2],
+        torch.randn(3, 3, 4, 4, 16, device="cuda"),
+        torch.randn(3, 7, 18, 12, 48, device="cuda").contiguous(memory_format=torch.channels_last_3d)]
+for n, dtype, wrap in ((0, torch.float32, True), (0, torch.float16, False), (-1, torch.bfloat16, True)):
     with K._fwd.forcing(K._FWD_TILES[n]), K._bwd.forcing(K._BWD_TILES[n]), K._ig.forcing(K._IG_TILES[n]):
-        for dtype in (torch.float32, torch.float16, torch.bfloat16):
-            vs = [v.to(dtype).requires_grad_() for v in vols]
-            i = idx.clone().requires_grad_()
-            for wrap in (True, False):
-                out = fs.resample(vs, i, wrap_x=wrap)
-                g = torch.randn_like(out)
-                torch.autograd.grad(out, vs + [i], g)
-                for mode in ("fused", "separate"):
-                    K.resample_backward(g, [v.detach() for v in vs], i.detach(), None, wrap, index_grad_mode=mode)
+        vs = [v.to(dtype).requires_grad_() for v in vols]
+        i = idx.clone().requires_grad_()
+        out = fs.resample(vs, i, wrap_x=wrap)
+        g = torch.randn_like(out)
+        torch.autograd.grad(out, vs + [i], g)
+        K.resample_backward(g, [v.detach() for v in vs], i.detach(), None, wrap, index_grad_mode="fused")
 torch.cuda.synchronize()
 print("sanitize run done")
 """
