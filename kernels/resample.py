@@ -1,8 +1,8 @@
 """Triton kernels of SPEC §2.3: swept feature volume resampling, every level in one launch.
 
-Forward (``_resample_fwd_kernel``): a program owns a tile of output pixels and a block of one
-level's channels. It computes each pixel's eight trilinear taps once (depth ``d̂/r`` and rows
-clamp, columns wrap unless ``WRAP`` is off) and gathers them for every channel of the block,
+Forward (``_resample_fwd_kernel``): a program owns a tile of output pixels of one level. It
+computes each pixel's eight trilinear taps once (depth ``d̂/r`` and rows clamp, columns wrap
+unless ``WRAP`` is off) and gathers them for the level's channels, a small block at a time,
 writing straight into that level's channel range of the concatenated ``(B, ΣC_i, H, W)`` output.
 The grid is the union of every level's programs (up to :data:`MAX_LEVELS` per launch), so one
 launch serves the whole pyramid and no per-level output or ``torch.cat`` exists.
@@ -16,12 +16,13 @@ the result is deterministic, needs no atomics and no zero-fill pass. A pixel tou
 depths, so the program first finds each column's depth band ``[lo, hi]`` (the taps of its
 window) and accumulates only ``BLOCK_D`` depths of that band at a time (one chunk for a smooth
 index map); the depths outside the band are stored as zeros. The reduction ``r`` of each level
-is a compile-time constant here, so a window row is one coalesced ``(BX, r)`` pixel block.
+is a compile-time constant here, so a window row is one ``(BX, 2r)`` block of pixels.
 
-Index gradient: either fused into the volume-gradient kernel (each program adds its columns'
-share to a float32 map with atomics: fast, order-dependent) or a per-pixel kernel
-(``_resample_index_grad_kernel``) that re-reads the incoming gradient and the taps and writes
-each pixel once (deterministic; used whenever ``torch.are_deterministic_algorithms_enabled()``).
+Index gradient: a per-pixel kernel (``_resample_index_grad_kernel``) that re-reads the incoming
+gradient and the eight taps and writes each pixel once (deterministic; always used under
+``torch.are_deterministic_algorithms_enabled()``), or fused into the volume-gradient kernel, each
+program adding its columns' share to a float32 map with atomics (order-dependent; a candidate the
+GPU check times, see :data:`DEFAULT_INDEX_GRAD`).
 
 Offsets are int32 when every element offset of every tensor of the call fits in 31 bits (one
 instruction per address) and int64 otherwise (``OFF_T``, chosen by the launchers), so tensors
@@ -97,7 +98,8 @@ def _depth_taps(iv, r, Di, POW2: tl.constexpr):
 def _pixel_taps(IDX, b, p, p_ok, W, i_b, i_h, i_w, Di, Hi, Wi, r, s_d, s_h, s_w,
                 WRAP: tl.constexpr, OFF_T: tl.constexpr):
     """The eight trilinear taps of a tile of pixels at one level: offsets (z·s_d + y·s_h +
-    x·s_w, OFF_T) and weights, in the reference's order and products, and dz."""
+    x·s_w, OFF_T, in the reference's tap order), the depth weights 1 − t_z and t_z, the four
+    w_y·w_x, and dz."""
     y = p // W
     x = p - y * W
     iv = tl.load(IDX + b * i_b + y.to(OFF_T) * i_h + x.to(OFF_T) * i_w, mask=p_ok, other=0.0).to(tl.float32)
@@ -620,9 +622,10 @@ def resample_forward(volumes, index: torch.Tensor, reductions, wrap_x: bool = Tr
 
     One launch per :data:`MAX_LEVELS` levels (one for the usual pyramid of three or four).
 
-    Traffic: writes the output once (ΣC_i·elem bytes per pixel), reads the index once (4 bytes
-    per pixel) and gathers 8 voxels per output element, of which only the distinct ones leave
-    DRAM: about two depths per voxel column for a smooth index map.
+    Traffic: writes the output once (ΣC_i·elem bytes per pixel), reads the index once and
+    gathers 8 voxels per output element, of which only the distinct ones need leave DRAM: about
+    four depths per voxel column and channel for the benchmark's smooth map (a quarter of the
+    output's bytes there).
     """
     volumes, index, rs = _validate.resample_args(volumes, index, reductions)
     _check_kernel_input(volumes, index, rs)
@@ -711,10 +714,11 @@ def resample_backward(grad: torch.Tensor, volumes, index: torch.Tensor, reductio
     ``torch.are_deterministic_algorithms_enabled()``, else :data:`DEFAULT_INDEX_GRAD`.
     The volume gradients are deterministic either way.
 
-    Traffic: every volume gradient written once (zeros included, no fill pass), the incoming
-    gradient read once per window row that holds it (twice, mostly from L2), the index read
-    about 2r times per level (L2); the index gradient adds 4 bytes per pixel written, plus with
-    "separate" a second read of the incoming gradient and the 8 taps per element.
+    Traffic: every volume gradient written once (zeros included, no fill pass); the incoming
+    gradient read by the two voxel rows each pixel row feeds, once per pass over the depth band
+    (from DRAM once, the rest from L1/L2), the index likewise per level; the index gradient adds
+    4 bytes per pixel written, plus with "separate" one more read of the incoming gradient and the
+    8 taps per element (the forward's voxels).
     """
     volumes, index, rs = _validate.resample_args(volumes, index, reductions)
     _check_kernel_input(volumes, index, rs)
