@@ -272,6 +272,25 @@ def _point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
 
 
 @triton.jit
+def _fwd_taps(GRID, CAM, Q, RAYS, point, i, pix, mask_p, h, w, s_h, s_w, RIG: tl.constexpr,
+              COORD64: tl.constexpr, NCOEF: tl.constexpr):
+    u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
+    iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
+    return (_tap_offset(iu, iv, 0, 0, h, w, s_h, s_w), _tap_offset(iu, iv, 1, 0, h, w, s_h, s_w),
+            _tap_offset(iu, iv, 0, 1, h, w, s_h, s_w), _tap_offset(iu, iv, 1, 1, h, w, s_h, s_w),
+            m00, m01, m10, m11, w00, w01, w10, w11)
+
+
+@triton.jit
+def _fwd_rows(F, OUT, rows, mrows, dst, pix, mask_p, o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11):
+    acc = _gather_tap(F, rows, mrows, o00, m00, w00)
+    acc += _gather_tap(F, rows, mrows, o01, m01, w01)
+    acc += _gather_tap(F, rows, mrows, o10, m10, w10)
+    acc += _gather_tap(F, rows, mrows, o11, m11, w11)
+    tl.store(OUT + pix[:, None] + dst[None, :], acc.to(OUT.dtype.element_ty), mask=mask_p[:, None] & mrows[None, :])
+
+
+@triton.jit
 def _sweep_fwd_kernel(
     F,  # *fp16/bf16/fp32: features (B, K, C, h, w), any strides
     OUT,  # *out dtype: (B, K·C, N, H, W) contiguous
@@ -280,21 +299,18 @@ def _sweep_fwd_kernel(
     s_b, s_k, s_c, s_h, s_w,
     RIG: tl.constexpr, COORD64: tl.constexpr, NCOEF: tl.constexpr,
     BLOCK_B: tl.constexpr, BLOCK_C: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr,
+    C_OUTER: tl.constexpr,
 ):
+    # C_OUTER: the sphere loop inside the (batch, channel) blocks, so that one block's taps at
+    # consecutive spheres (< 1 px apart) hit L1; the taps are recomputed per block. Otherwise the
+    # taps are computed once per sphere and every block gathers them.
     kg = tl.program_id(2).to(tl.int64)  # g·K + k
     k = kg % K
     g = kg // K
     pix, mask_p, d0, d1 = _point_tile(HW, N, BLOCK_P, BLOCK_D)
     CAM = CAMS + k * NPARAM
     ob, oc = _row_tile(BLOCK_B, BLOCK_C)
-    for i in range(d0, d1):
-        u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, (kg * N + i) * HW + pix, pix, mask_p, RIG, COORD64,
-                       NCOEF)
-        iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
-        o00 = _tap_offset(iu, iv, 0, 0, h, w, s_h, s_w)
-        o01 = _tap_offset(iu, iv, 1, 0, h, w, s_h, s_w)
-        o10 = _tap_offset(iu, iv, 0, 1, h, w, s_h, s_w)
-        o11 = _tap_offset(iu, iv, 1, 1, h, w, s_h, s_w)
+    if C_OUTER:
         for b0 in range(0, BPG, BLOCK_B):
             bb = b0 + ob
             b = g * BPG + bb
@@ -302,13 +318,25 @@ def _sweep_fwd_kernel(
                 cc = c0 + oc
                 mrows = (bb < BPG) & (cc < C)
                 rows = b * s_b + k * s_k + cc * s_c
-                acc = _gather_tap(F, rows, mrows, o00, m00, w00)
-                acc += _gather_tap(F, rows, mrows, o01, m01, w01)
-                acc += _gather_tap(F, rows, mrows, o10, m10, w10)
-                acc += _gather_tap(F, rows, mrows, o11, m11, w11)
-                dst = (((b * K + k) * C + cc) * N + i) * HW
-                tl.store(OUT + pix[:, None] + dst[None, :], acc.to(OUT.dtype.element_ty),
-                         mask=mask_p[:, None] & mrows[None, :])
+                for i in range(d0, d1):
+                    o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = _fwd_taps(
+                        GRID, CAM, Q, RAYS, (kg * N + i) * HW + pix, i, pix, mask_p, h, w, s_h, s_w, RIG, COORD64,
+                        NCOEF)
+                    _fwd_rows(F, OUT, rows, mrows, (((b * K + k) * C + cc) * N + i) * HW, pix, mask_p,
+                              o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11)
+    else:
+        for i in range(d0, d1):
+            o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = _fwd_taps(
+                GRID, CAM, Q, RAYS, (kg * N + i) * HW + pix, i, pix, mask_p, h, w, s_h, s_w, RIG, COORD64, NCOEF)
+            for b0 in range(0, BPG, BLOCK_B):
+                bb = b0 + ob
+                b = g * BPG + bb
+                for c0 in range(0, C, BLOCK_C):
+                    cc = c0 + oc
+                    mrows = (bb < BPG) & (cc < C)
+                    rows = b * s_b + k * s_k + cc * s_c
+                    _fwd_rows(F, OUT, rows, mrows, (((b * K + k) * C + cc) * N + i) * HW, pix, mask_p,
+                              o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11)
 
 
 # ---- backward, atomic --------------------------------------------------------------------------
@@ -494,10 +522,12 @@ def _tiles(names, rows):
 # computed once per pixel (PTX: one sqrt.rn.f64 per thread), instead of recomputing them on every
 # lane of a channel tile (16 per thread at BLOCK_P = 64 on 4 warps). Rows (batch × channel
 # blocks) of 4–16 keep the 64-bit tap addresses in registers (32 rows: 255 registers + spills).
-# Forward: BLOCK_D spheres per program, whose taps re-read from L1.
-_FWD_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_P", "BLOCK_D", "num_warps"), [
-    (1, 8, 128, 4, 4), (1, 16, 128, 4, 4), (1, 8, 128, 8, 4), (1, 4, 128, 4, 4), (1, 8, 256, 4, 8),
-    (2, 8, 128, 4, 4), (4, 4, 128, 2, 4)])
+# Forward: BLOCK_D spheres per program; C_OUTER loops them inside each (batch, channel) block so
+# that a block's taps at consecutive spheres re-read from L1 (the gather's L2 traffic is 4 taps ×
+# the element size per output element: 2.5 GB at B = 1, C = 32, against 0.6 GB written).
+_FWD_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_P", "BLOCK_D", "C_OUTER", "num_warps"), [
+    (1, 8, 128, 4, False, 4), (1, 16, 128, 4, False, 4), (1, 8, 128, 8, True, 4), (1, 16, 128, 8, True, 4),
+    (1, 8, 256, 4, False, 8), (2, 8, 128, 4, False, 4), (4, 4, 128, 2, False, 4), (1, 4, 128, 4, False, 4)])
 # Atomic backward: BLOCK_D is the run over which a slot's sum is kept before it is added (1: a
 # plain scatter, the baseline of the run-length idea).
 _BWD_ATOMIC_TILES = _tiles(("BLOCK_C", "BLOCK_P", "BLOCK_D", "num_warps"), [
@@ -506,7 +536,8 @@ _BWD_GATHER_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_J", "num_warps"), [
     (1, 8, 128, 4), (1, 16, 128, 4), (4, 4, 128, 4), (2, 8, 128, 4), (1, 8, 64, 2), (1, 16, 256, 8)])
 _POINT_TILES = _tiles(("BLOCK_P", "BLOCK_D", "num_warps"), [(128, 4, 4), (256, 2, 4)])
 # Under the interpreter small tiles make the tests cross tile, chunk and channel-block edges.
-_fwd = Tuned(_sweep_fwd_kernel, _FWD_TILES, {"BLOCK_B": 2, "BLOCK_C": 2, "BLOCK_P": 16, "BLOCK_D": 2})
+_fwd = Tuned(_sweep_fwd_kernel, _FWD_TILES, {"BLOCK_B": 2, "BLOCK_C": 2, "BLOCK_P": 16, "BLOCK_D": 2,
+                                              "C_OUTER": False})
 _bwd_atomic = Tuned(_sweep_bwd_atomic_kernel, _BWD_ATOMIC_TILES, {"BLOCK_C": 2, "BLOCK_P": 16, "BLOCK_D": 2})
 _bwd_gather = Tuned(_sweep_bwd_gather_kernel, _BWD_GATHER_TILES, {"BLOCK_B": 2, "BLOCK_C": 2, "BLOCK_J": 16})
 _keys = Tuned(_sweep_keys_kernel, _POINT_TILES, {"BLOCK_P": 16, "BLOCK_D": 2})

@@ -201,6 +201,25 @@ def test_kernels_on_and_past_the_border(nan_scratch):
 
 
 @requires_triton
+def test_forward_loop_orders_agree():
+    """Spheres outside or inside the (batch, channel) blocks (C_OUTER, a tuner choice): the same
+    sums in the same order, so the same bits, in both modes."""
+    from fastsweep.kernels import sweep as k
+
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(2, rig.min_depth)
+    cams, q64, rays = ops_mod.rig_tensors(rig, q, (2, 9), 2, 45.0, "cpu")
+    feats = _features(2, 4, 3, 19, 20, torch.float32)
+    tile = dict(k._fwd.interpret_config)
+    outs = []
+    for c_outer in (False, True):
+        with k._fwd.forcing({**tile, "C_OUTER": c_outer}):
+            outs.append((k.sweep_forward(feats, random_grid(4, 2, 2, 9, 19, 20, batch=2).float()),
+                         k.sweep_rig_forward(feats, cams, q64, rays)))
+    assert torch.equal(outs[0][0], outs[1][0]) and torch.equal(outs[0][1], outs[1][1])
+
+
+@requires_triton
 def test_grid_expanded_over_the_batch_is_read_once():
     from fastsweep.kernels import sweep as k
 
