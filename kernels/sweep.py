@@ -7,11 +7,12 @@ and rounds ``(u, v)`` to float32 exactly where :func:`fastsweep.sweep_grid` roun
 grid: both modes then sample the same points and share every line after the coordinates.
 
 Forward: a program owns BLOCK_P consecutive output pixels of one camera (and grid batch) and a
-chunk of BLOCK_D spheres. Per sphere it computes the four taps once and gathers them for every
-(batch, channel) tile that shares this grid, storing straight into the camera-major
-``(B, K·C, N, H, W)`` layout (contiguous along the pixels). Consecutive spheres hit nearly the
-same feature pixels (far spheres differ by less than a pixel), so the chunk re-reads its taps
-from L1.
+chunk of BLOCK_D spheres, one pixel per thread. Per sphere it computes the four taps and gathers
+them for every (batch, channel) block that shares this grid, storing straight into the
+camera-major ``(B, K·C, N, H, W)`` layout (each warp store 32 consecutive pixels). The tuner also
+tries the spheres inside the channel blocks (``C_OUTER``): consecutive spheres hit nearly the same
+feature pixels (far spheres differ by less than a pixel), so a block's taps re-read from L1, at
+the price of recomputing the taps per block.
 
 Backward to the features, two paths:
 
@@ -788,12 +789,19 @@ _MAPS: dict = {}
 _MAX_MAPS = 4  # maps are large (4 bytes a tap): keep the few grids/rigs in use
 
 
+def _root(t: torch.Tensor) -> torch.Tensor:
+    # the tensor the caller holds: the op often gets a fresh view of it (the grid unsqueezed to
+    # (1, K, D, H, W, 2)); views share its storage and its version counter
+    return t._base if t._base is not None else t
+
+
 def _identity(s: _Sampling, h: int, w: int):
     try:
         versions = tuple(t._version for t in s.tensors)
     except RuntimeError:  # inference tensors keep no version counter: no caching
         return None, None
-    key = (h, w) + tuple((id(t), t.data_ptr(), tuple(t.shape), t.stride(), t.dtype, t.device) for t in s.tensors)
+    key = (h, w) + tuple((id(_root(t)), t.data_ptr(), tuple(t.shape), t.stride(), t.dtype, t.device)
+                         for t in s.tensors)
     return key, versions
 
 
@@ -804,18 +812,18 @@ def inverse_map(s: _Sampling, h: int, w: int):
     are not modified in place."""
     key, versions = _identity(s, h, w)
     hit = _MAPS.get(key) if key is not None else None
-    if hit is not None and hit.versions == versions and all(r() is t for r, t in zip(hit.refs, s.tensors)):
+    if hit is not None and hit.versions == versions and all(r() is _root(t) for r, t in zip(hit.refs, s.tensors)):
         return hit.rowptr, hit.ent
     rowptr, ent = _build_inverse_map(s, h, w)
     if key is not None:
         entry = _MapEntry()
-        entry.refs = tuple(weakref.ref(t) for t in s.tensors)
+        entry.refs = tuple(weakref.ref(_root(t)) for t in s.tensors)
         entry.versions, entry.rowptr, entry.ent = versions, rowptr, ent
         while len(_MAPS) >= _MAX_MAPS:
             _MAPS.pop(next(iter(_MAPS)))
         _MAPS[key] = entry
         for t in s.tensors:  # drop the map with the grid it was built from
-            weakref.finalize(t, _MAPS.pop, key, None)
+            weakref.finalize(_root(t), _MAPS.pop, key, None)
     return rowptr, ent
 
 

@@ -237,9 +237,10 @@ def test_deterministic_mode_takes_the_gather_and_repeats_bits(monkeypatch):
     from fastsweep.kernels import sweep as k
 
     monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
-    calls = []
-    real = k._gather_backward
+    calls, builds = [], []
+    real, real_build = k._gather_backward, k._build_inverse_map
     monkeypatch.setattr(k, "_gather_backward", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(k, "_build_inverse_map", lambda *a: builds.append(1) or real_build(*a))
     feats = _features(2, 2, 3, 6, 7, torch.float32).requires_grad_()
     grid = random_grid(2, 3, 3, 5, 6, 7).float()
     g = torch.randn(2, 6, 3, 3, 5)
@@ -259,6 +260,7 @@ def test_deterministic_mode_takes_the_gather_and_repeats_bits(monkeypatch):
     finally:
         torch.use_deterministic_algorithms(prev)
     assert len(calls) == 2
+    assert len(builds) == 1  # the op sees a fresh (1, K, ...) view of the grid each call: found again
     assert torch.equal(first, second)
     assert torch.allclose(first, fast, atol=1e-5)
 
