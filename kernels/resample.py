@@ -38,7 +38,9 @@ import triton.language as tl
 from fastsweep import _validate
 from fastsweep.kernels._tuning import INTERPRET, Tuned
 
-MAX_LEVELS = 4  # levels per launch; more levels are served by several launches (see the launchers)
+# Levels per launch: each level's code is unrolled into the kernel, so the cap bounds its size and
+# compile time; more levels are served by several launches (see the launchers).
+MAX_LEVELS = 4
 
 
 # ---- taps, shared by the three kernels -------------------------------------------------------
@@ -115,10 +117,12 @@ def _pixel_taps(IDX, b, p, p_ok, W, i_b, i_h, i_w, Di, Hi, Wi, r, s_d, s_h, s_w,
     wz0 = 1.0 - tz
     wy0 = 1.0 - ty
     wx0 = 1.0 - tx
-    offs = (oz0 + oy0 + ox0, oz0 + oy0 + ox1, oz0 + oy1 + ox0, oz0 + oy1 + ox1,
-            oz1 + oy0 + ox0, oz1 + oy0 + ox1, oz1 + oy1 + ox0, oz1 + oy1 + ox1)
-    wyx = (wy0 * wx0, wy0 * tx, ty * wx0, ty * tx)
-    return y, x, offs, wz0, tz, wyx, dz
+    # as rows [1, BLOCK_P], to broadcast against a block of channels
+    offs = ((oz0 + oy0 + ox0)[None, :], (oz0 + oy0 + ox1)[None, :], (oz0 + oy1 + ox0)[None, :],
+            (oz0 + oy1 + ox1)[None, :], (oz1 + oy0 + ox0)[None, :], (oz1 + oy0 + ox1)[None, :],
+            (oz1 + oy1 + ox0)[None, :], (oz1 + oy1 + ox1)[None, :])
+    wyx = ((wy0 * wx0)[None, :], (wy0 * tx)[None, :], (ty * wx0)[None, :], (ty * tx)[None, :])
+    return y, x, offs, wz0[None, :], tz[None, :], wyx, dz
 
 
 # ---- forward ---------------------------------------------------------------------------------
@@ -139,22 +143,7 @@ def _fwd_level(
     p_ok = p < HW
     y, x, o, wz0, tz, wyx, _ = _pixel_taps(IDX, b, p, p_ok, W, i_b, i_h, i_w, Di, Hi, Wi, r, s_d, s_h, s_w,
                                            WRAP, OFF_T)
-    w000 = (wz0 * wyx[0])[None, :]
-    w001 = (wz0 * wyx[1])[None, :]
-    w010 = (wz0 * wyx[2])[None, :]
-    w011 = (wz0 * wyx[3])[None, :]
-    w100 = (tz * wyx[0])[None, :]
-    w101 = (tz * wyx[1])[None, :]
-    w110 = (tz * wyx[2])[None, :]
-    w111 = (tz * wyx[3])[None, :]
-    o000 = o[0][None, :]
-    o001 = o[1][None, :]
-    o010 = o[2][None, :]
-    o011 = o[3][None, :]
-    o100 = o[4][None, :]
-    o101 = o[5][None, :]
-    o110 = o[6][None, :]
-    o111 = o[7][None, :]
+    w = (wz0 * wyx[0], wz0 * wyx[1], wz0 * wyx[2], wz0 * wyx[3], tz * wyx[0], tz * wyx[1], tz * wyx[2], tz * wyx[3])
     # the taps are computed once; the channels go by in small blocks (few registers per thread),
     # the pointers stepping by BLOCK_C channels
     c = tl.arange(0, BLOCK_C)
@@ -164,14 +153,9 @@ def _fwd_level(
     o_step = BLOCK_C * tl.cast(HW, OFF_T)
     for c0 in range(0, C, BLOCK_C):
         m = (c0 + c < C)[:, None] & p_ok[None, :]
-        acc = tl.load(vb + o000, mask=m, other=0.0).to(tl.float32) * w000
-        acc += tl.load(vb + o001, mask=m, other=0.0).to(tl.float32) * w001
-        acc += tl.load(vb + o010, mask=m, other=0.0).to(tl.float32) * w010
-        acc += tl.load(vb + o011, mask=m, other=0.0).to(tl.float32) * w011
-        acc += tl.load(vb + o100, mask=m, other=0.0).to(tl.float32) * w100
-        acc += tl.load(vb + o101, mask=m, other=0.0).to(tl.float32) * w101
-        acc += tl.load(vb + o110, mask=m, other=0.0).to(tl.float32) * w110
-        acc += tl.load(vb + o111, mask=m, other=0.0).to(tl.float32) * w111
+        acc = tl.load(vb + o[0], mask=m, other=0.0).to(tl.float32) * w[0]
+        for k in tl.static_range(1, 8):
+            acc += tl.load(vb + o[k], mask=m, other=0.0).to(tl.float32) * w[k]
         tl.store(ob, acc.to(OUT.dtype.element_ty), mask=m)
         vb += v_step
         ob += o_step
@@ -182,13 +166,9 @@ def _resample_fwd_kernel(
     OUT,  # *dtype: (B, C_tot, H, W) contiguous, the concatenated output
     IDX,  # *fp16/bf16/fp32: index (B, H, W), strides i_b, i_h, i_w
     B, H, W, C_tot, i_b, i_h, i_w,
-    # per level l < NUM_LEVELS: volume (B, C, D, H/r, W/r) any strides, sizes, r, first output channel
-    V0, C0, D0, H0, W0, R0, O0, S0b, S0c, S0d, S0h, S0w,
-    V1, C1, D1, H1, W1, R1, O1, S1b, S1c, S1d, S1h, S1w,
-    V2, C2, D2, H2, W2, R2, O2, S2b, S2c, S2d, S2h, S2w,
-    V3, C3, D3, H3, W3, R3, O3, S3b, S3c, S3d, S3h, S3w,
-    WRAP: tl.constexpr,
+    LEVELS,  # per level: (volume (B, C, D, H/r, W/r) any strides, C, D, H/r, W/r, r, first channel, 5 strides)
     NUM_LEVELS: tl.constexpr,
+    WRAP: tl.constexpr,
     OFF_T: tl.constexpr,  # offset type: int32 when every offset of every tensor fits, else int64
     BLOCK_P: tl.constexpr,
     BLOCK_C: tl.constexpr,
@@ -197,21 +177,11 @@ def _resample_fwd_kernel(
     # of its level's channels (the launcher puts the widest levels first)
     pid = tl.program_id(0)
     per_level = tl.cdiv(H * W, BLOCK_P) * B
-    if pid < per_level:
-        _fwd_level(pid, OUT, IDX, B, H, W, C_tot, i_b, i_h, i_w,
-                   V0, C0, D0, H0, W0, R0, O0, S0b, S0c, S0d, S0h, S0w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
-    if NUM_LEVELS > 1:
-        if (pid >= per_level) & (pid < 2 * per_level):
-            _fwd_level(pid - per_level, OUT, IDX, B, H, W, C_tot, i_b, i_h, i_w,
-                       V1, C1, D1, H1, W1, R1, O1, S1b, S1c, S1d, S1h, S1w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
-    if NUM_LEVELS > 2:
-        if (pid >= 2 * per_level) & (pid < 3 * per_level):
-            _fwd_level(pid - 2 * per_level, OUT, IDX, B, H, W, C_tot, i_b, i_h, i_w,
-                       V2, C2, D2, H2, W2, R2, O2, S2b, S2c, S2d, S2h, S2w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
-    if NUM_LEVELS > 3:
-        if pid >= 3 * per_level:
-            _fwd_level(pid - 3 * per_level, OUT, IDX, B, H, W, C_tot, i_b, i_h, i_w,
-                       V3, C3, D3, H3, W3, R3, O3, S3b, S3c, S3d, S3h, S3w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
+    for lv in tl.static_range(NUM_LEVELS):
+        if (pid >= lv * per_level) & (pid < (lv + 1) * per_level):
+            V, C, Di, Hi, Wi, r, coff, s_b, s_c, s_d, s_h, s_w = LEVELS[lv]
+            _fwd_level(pid - lv * per_level, OUT, IDX, B, H, W, C_tot, i_b, i_h, i_w,
+                       V, C, Di, Hi, Wi, r, coff, s_b, s_c, s_d, s_h, s_w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
 
 
 # ---- backward: volume gradients by gather (+ the index gradient, fused, by atomics) ------------
@@ -342,6 +312,11 @@ def _bwd_level(
                  mask=m_cols & (outside & (d < Di)[:, None])[None, :, :])
 
 
+@triton.constexpr_function
+def _next_pow2_c(r):
+    return 1 << (int(r) - 1).bit_length()
+
+
 @triton.jit
 def _bwd_programs(B, C, Hi, Wi, RP: tl.constexpr, BLOCK_PIX: tl.constexpr, BLOCK_C: tl.constexpr):
     # as _bwd_level decomposes its program id (and the launcher's grid counts them)
@@ -355,16 +330,11 @@ def _resample_bwd_kernel(
     IDX, i_b, i_h, i_w,  # *fp16/bf16/fp32: index (B, H, W)
     GI,  # *fp32 (B, H, W) contiguous, zeroed: index gradient (IG only)
     B, H, W,
-    # per level l < NUM_LEVELS: volume, its gradient, sizes, first channel; R_l is a constexpr
-    V0, S0b, S0c, S0d, S0h, S0w, G0, T0b, T0c, T0d, T0h, T0w, C0, D0, H0, W0, O0,
-    V1, S1b, S1c, S1d, S1h, S1w, G1, T1b, T1c, T1d, T1h, T1w, C1, D1, H1, W1, O1,
-    V2, S2b, S2c, S2d, S2h, S2w, G2, T2b, T2c, T2d, T2h, T2w, C2, D2, H2, W2, O2,
-    V3, S3b, S3c, S3d, S3h, S3w, G3, T3b, T3c, T3d, T3h, T3w, C3, D3, H3, W3, O3,
-    R0: tl.constexpr, R1: tl.constexpr, R2: tl.constexpr, R3: tl.constexpr,
-    RP0: tl.constexpr, RP1: tl.constexpr, RP2: tl.constexpr, RP3: tl.constexpr,
+    LEVELS,  # per level: (volume, 5 strides, its gradient, 5 strides, C, D, H/r, W/r, first channel)
+    RS: tl.constexpr,  # per level: the reduction r
+    NUM_LEVELS: tl.constexpr,
     WRAP: tl.constexpr,
     IG: tl.constexpr,
-    NUM_LEVELS: tl.constexpr,
     OFF_T: tl.constexpr,
     BLOCK_PIX: tl.constexpr,  # pixels per half window row (BX·RP), shared by the levels
     BLOCK_C: tl.constexpr,
@@ -374,28 +344,15 @@ def _resample_bwd_kernel(
     # grid = every level's (column tile, row, channel block, batch) programs, level after level;
     # the launcher puts the levels with the widest windows (the longest programs) first
     pid = tl.program_id(0)
-    e0 = _bwd_programs(B, C0, H0, W0, RP0, BLOCK_PIX, BLOCK_C)
-    if pid < e0:
-        _bwd_level(pid, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
-                   V0, S0b, S0c, S0d, S0h, S0w, G0, T0b, T0c, T0d, T0h, T0w, C0, D0, H0, W0, O0,
-                   R0, RP0, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
-    if NUM_LEVELS > 1:
-        e1 = e0 + _bwd_programs(B, C1, H1, W1, RP1, BLOCK_PIX, BLOCK_C)
-        if (pid >= e0) & (pid < e1):
-            _bwd_level(pid - e0, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
-                       V1, S1b, S1c, S1d, S1h, S1w, G1, T1b, T1c, T1d, T1h, T1w, C1, D1, H1, W1, O1,
-                       R1, RP1, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
-        if NUM_LEVELS > 2:
-            e2 = e1 + _bwd_programs(B, C2, H2, W2, RP2, BLOCK_PIX, BLOCK_C)
-            if (pid >= e1) & (pid < e2):
-                _bwd_level(pid - e1, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
-                           V2, S2b, S2c, S2d, S2h, S2w, G2, T2b, T2c, T2d, T2h, T2w, C2, D2, H2, W2, O2,
-                           R2, RP2, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
-            if NUM_LEVELS > 3:
-                if pid >= e2:
-                    _bwd_level(pid - e2, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
-                               V3, S3b, S3c, S3d, S3h, S3w, G3, T3b, T3c, T3d, T3h, T3w, C3, D3, H3, W3, O3,
-                               R3, RP3, WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
+    start = 0
+    for lv in tl.static_range(NUM_LEVELS):  # (constexprs cannot be rebound in it: RS[lv] inline)
+        V, s_b, s_c, s_d, s_h, s_w, GV, t_b, t_c, t_d, t_h, t_w, C, Di, Hi, Wi, coff = LEVELS[lv]
+        end = start + _bwd_programs(B, C, Hi, Wi, _next_pow2_c(RS[lv]), BLOCK_PIX, BLOCK_C)
+        if (pid >= start) & (pid < end):
+            _bwd_level(pid - start, GRAD, g_b, g_c, g_h, g_w, IDX, i_b, i_h, i_w, GI, H, W,
+                       V, s_b, s_c, s_d, s_h, s_w, GV, t_b, t_c, t_d, t_h, t_w, C, Di, Hi, Wi, coff,
+                       RS[lv], _next_pow2_c(RS[lv]), WRAP, IG, OFF_T, BLOCK_PIX, BLOCK_C, BLOCK_D, BLOCK_Z)
+        start = end
 
 
 # ---- backward: the index gradient per pixel (deterministic) -----------------------------------
@@ -410,18 +367,6 @@ def _index_grad_level(
     """Σ_c g(c, p)·d out(c, p)/d index of one level, for a tile of pixels: [BLOCK_P] float32."""
     y, x, o, _, _, wyx, dz = _pixel_taps(IDX, b, p, p_ok, W, i_b, i_h, i_w, Di, Hi, Wi, r, s_d, s_h, s_w,
                                          WRAP, OFF_T)
-    o000 = o[0][None, :]
-    o001 = o[1][None, :]
-    o010 = o[2][None, :]
-    o011 = o[3][None, :]
-    o100 = o[4][None, :]
-    o101 = o[5][None, :]
-    o110 = o[6][None, :]
-    o111 = o[7][None, :]
-    w00 = wyx[0][None, :]
-    w01 = wyx[1][None, :]
-    w10 = wyx[2][None, :]
-    w11 = wyx[3][None, :]
     c = tl.arange(0, BLOCK_C)
     vb = V + b * s_b + c.to(OFF_T)[:, None] * s_c
     gb = GRAD + b * g_b + (coff + c).to(OFF_T)[:, None] * g_c + (y.to(OFF_T) * g_h + x.to(OFF_T) * g_w)[None, :]
@@ -431,14 +376,12 @@ def _index_grad_level(
     for c0 in range(0, C, BLOCK_C):
         m = (c0 + c < C)[:, None] & p_ok[None, :]
         g = tl.load(gb, mask=m, other=0.0).to(tl.float32)
-        dv = (tl.load(vb + o100, mask=m, other=0.0).to(tl.float32)
-              - tl.load(vb + o000, mask=m, other=0.0).to(tl.float32)) * w00
-        dv += (tl.load(vb + o101, mask=m, other=0.0).to(tl.float32)
-               - tl.load(vb + o001, mask=m, other=0.0).to(tl.float32)) * w01
-        dv += (tl.load(vb + o110, mask=m, other=0.0).to(tl.float32)
-               - tl.load(vb + o010, mask=m, other=0.0).to(tl.float32)) * w10
-        dv += (tl.load(vb + o111, mask=m, other=0.0).to(tl.float32)
-               - tl.load(vb + o011, mask=m, other=0.0).to(tl.float32)) * w11
+        # d out / d z: V at the far depth minus V at the near one, bilinear in (y, x)
+        dv = (tl.load(vb + o[4], mask=m, other=0.0).to(tl.float32)
+              - tl.load(vb + o[0], mask=m, other=0.0).to(tl.float32)) * wyx[0]
+        for k in tl.static_range(1, 4):
+            dv += (tl.load(vb + o[4 + k], mask=m, other=0.0).to(tl.float32)
+                   - tl.load(vb + o[k], mask=m, other=0.0).to(tl.float32)) * wyx[k]
         acc += g * dv
         vb += v_step
         gb += g_step
@@ -451,12 +394,9 @@ def _resample_index_grad_kernel(
     GRAD, g_b, g_c, g_h, g_w,  # incoming gradient (B, C_tot, H, W), any strides
     IDX, i_b, i_h, i_w,
     B, H, W,
-    V0, C0, D0, H0, W0, R0, O0, S0b, S0c, S0d, S0h, S0w,
-    V1, C1, D1, H1, W1, R1, O1, S1b, S1c, S1d, S1h, S1w,
-    V2, C2, D2, H2, W2, R2, O2, S2b, S2c, S2d, S2h, S2w,
-    V3, C3, D3, H3, W3, R3, O3, S3b, S3c, S3d, S3h, S3w,
-    WRAP: tl.constexpr,
+    LEVELS,  # per level: as the forward's
     NUM_LEVELS: tl.constexpr,
+    WRAP: tl.constexpr,
     ACCUMULATE: tl.constexpr,  # add to GI: the fused path's map, or a pyramid of more than MAX_LEVELS
     OFF_T: tl.constexpr,
     BLOCK_P: tl.constexpr,
@@ -467,17 +407,11 @@ def _resample_index_grad_kernel(
     b = tl.program_id(1).to(OFF_T)
     p = pt * BLOCK_P + tl.arange(0, BLOCK_P)
     p_ok = p < HW
-    acc = _index_grad_level(b, p, p_ok, IDX, i_b, i_h, i_w, GRAD, g_b, g_c, g_h, g_w, H, W,
-                            V0, C0, D0, H0, W0, R0, O0, S0b, S0c, S0d, S0h, S0w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
-    if NUM_LEVELS > 1:
+    acc = tl.zeros([BLOCK_P], tl.float32)
+    for lv in tl.static_range(NUM_LEVELS):
+        V, C, Di, Hi, Wi, r, coff, s_b, s_c, s_d, s_h, s_w = LEVELS[lv]
         acc += _index_grad_level(b, p, p_ok, IDX, i_b, i_h, i_w, GRAD, g_b, g_c, g_h, g_w, H, W,
-                                 V1, C1, D1, H1, W1, R1, O1, S1b, S1c, S1d, S1h, S1w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
-    if NUM_LEVELS > 2:
-        acc += _index_grad_level(b, p, p_ok, IDX, i_b, i_h, i_w, GRAD, g_b, g_c, g_h, g_w, H, W,
-                                 V2, C2, D2, H2, W2, R2, O2, S2b, S2c, S2d, S2h, S2w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
-    if NUM_LEVELS > 3:
-        acc += _index_grad_level(b, p, p_ok, IDX, i_b, i_h, i_w, GRAD, g_b, g_c, g_h, g_w, H, W,
-                                 V3, C3, D3, H3, W3, R3, O3, S3b, S3c, S3d, S3h, S3w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
+                                 V, C, Di, Hi, Wi, r, coff, s_b, s_c, s_d, s_h, s_w, WRAP, OFF_T, BLOCK_P, BLOCK_C)
     out = GI + b * HW + p
     if ACCUMULATE:
         acc += tl.load(out, mask=p_ok, other=0.0)
@@ -577,14 +511,6 @@ def _groups(items):
     return [items[i:i + MAX_LEVELS] for i in range(0, len(items), MAX_LEVELS)]
 
 
-def _pad(per_level: list[tuple]) -> list:
-    # unused level slots repeat level 0's arguments; NUM_LEVELS keeps the kernel from reading them
-    flat = []
-    for i in range(MAX_LEVELS):
-        flat += per_level[min(i, len(per_level) - 1)]
-    return flat
-
-
 def _strides(t: torch.Tensor) -> tuple:
     # a size-1 axis is never stepped along: stride 0, so no offset arithmetic on it can overflow
     return tuple(0 if n == 1 else st for n, st in zip(t.shape, t.stride()))
@@ -607,9 +533,9 @@ assert all(cfg["BLOCK_C"] <= _STEP_ROWS for cfg in (*_FWD_TILES, *_BWD_TILES, *_
 _INT32_OFFSETS_BELOW = 2**31  # the tests lower it to run the int64 path on small tensors
 
 
-def _gather_args(group):
-    """Per-level arguments of the forward and index-gradient kernels: (volume, r, first channel)."""
-    return _pad([(v, v.shape[1], v.shape[2], v.shape[3], v.shape[4], r, coff, *_strides(v)) for v, r, coff in group])
+def _gather_args(group) -> tuple:
+    """LEVELS of the forward and index-gradient kernels, from [(volume, r, first channel)]."""
+    return tuple((v, v.shape[1], v.shape[2], v.shape[3], v.shape[4], r, coff, *_strides(v)) for v, r, coff in group)
 
 
 def _layout_key(v: torch.Tensor):
@@ -644,7 +570,7 @@ def resample_forward(volumes, index: torch.Tensor, reductions, wrap_x: bool = Tr
     levels.sort(key=lambda lv: -lv[0].shape[1])
     off_t = _offset_type(out, index, *volumes)
     for group in _groups(levels):
-        args = (out, index, B, H, W, C_tot, *_strides(index), *_gather_args(group))
+        args = (out, index, B, H, W, C_tot, *_strides(index), _gather_args(group))
         flags = {"WRAP": bool(wrap_x), "NUM_LEVELS": len(group), "OFF_T": off_t}
         key = ("fwd", B, H, W, tuple((tuple(v.shape[1:]), r, _layout_key(v)) for v, r, _ in group), out.dtype,
                index.dtype, bool(wrap_x), str(off_t))
@@ -659,7 +585,7 @@ def resample_forward(volumes, index: torch.Tensor, reductions, wrap_x: bool = Tr
 
 def _launch_index_grad(gi32, grad, index, group, wrap_x, accumulate, off_t):
     B, H, W = index.shape
-    args = (gi32, grad, *_strides(grad), index, *_strides(index), B, H, W, *_gather_args(group))
+    args = (gi32, grad, *_strides(grad), index, *_strides(index), B, H, W, _gather_args(group))
     flags = {"WRAP": bool(wrap_x), "NUM_LEVELS": len(group), "ACCUMULATE": bool(accumulate), "OFF_T": off_t}
     key = ("ig", B, H, W, tuple((tuple(v.shape[1:]), r, _layout_key(v)) for v, r, _ in group), grad.dtype,
            index.dtype, bool(wrap_x), bool(accumulate), str(off_t))
@@ -676,14 +602,11 @@ def _will_time(tuned: Tuned, key, t: torch.Tensor) -> bool:
 def _launch_volume_grads(grad, index, group, gi32, wrap_x, off_t):
     """group: [(volume, r, first channel, its gradient)], the widest windows first."""
     B, H, W = index.shape
-    per_level = [(v, *_strides(v), gv, *_strides(gv), v.shape[1], v.shape[2], v.shape[3], v.shape[4], coff)
-                 for v, r, coff, gv in group]
+    levels = tuple((v, *_strides(v), gv, *_strides(gv), v.shape[1], v.shape[2], v.shape[3], v.shape[4], coff)
+                   for v, r, coff, gv in group)
     rs = [r for _, r, _, _ in group]
-    rs = rs + [rs[0]] * (MAX_LEVELS - len(rs))
     ig = gi32 is not None
-    flags = {f"R{i}": r for i, r in enumerate(rs)}
-    flags.update({f"RP{i}": _next_pow2(r) for i, r in enumerate(rs)})
-    flags.update(WRAP=bool(wrap_x), IG=ig, NUM_LEVELS=len(group), OFF_T=off_t)
+    flags = dict(RS=tuple(rs), NUM_LEVELS=len(group), WRAP=bool(wrap_x), IG=ig, OFF_T=off_t)
     shapes = [(v.shape[1], v.shape[3], v.shape[4]) for v, _, _, _ in group]
 
     def grid(cfg):
@@ -694,7 +617,7 @@ def _launch_volume_grads(grad, index, group, gi32, wrap_x, off_t):
            index.dtype, bool(wrap_x), ig, str(off_t))
 
     def args(gi):
-        return (grad, *_strides(grad), index, *_strides(index), gi if ig else index, B, H, W, *_pad(per_level))
+        return (grad, *_strides(grad), index, *_strides(index), gi if ig else index, B, H, W, levels)
 
     if ig and _will_time(_bwd, key, grad):
         # the tuner launches the kernel many times: let its atomics land in a scratch map
