@@ -363,7 +363,8 @@ def _time(row, name, fn, graph=True):
 def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[dict]:
     pb = Problem(B, C)
     rows = []
-    feats = {cl: [pb.features(torch.float32, cl, seed=s) for s in range(2)] for cl in (False, True)}
+    feats = {(cl, dt): [pb.features(dt, cl, seed=s) for s in range(2)]
+             for cl, dt in ((False, torch.float32), (True, torch.float32), (True, torch.bfloat16))}
     gridn = pb.baseline_grid()
     grid6 = pb.grid[None]
     vol_shape = (B, pb.K * C, N_SPHERES, *SIZE)
@@ -378,25 +379,30 @@ def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[
 
         return fb
 
+    f32, bf16 = torch.float32, torch.bfloat16
     contenders = [
-        # name, kind, channels_last, out dtype, backward setting (None / "det" / ACC_LAYOUT)
-        ("triton_a", "grid", False, torch.float32, None),
-        ("triton_a_det", "grid", False, torch.float32, "det"),
-        ("triton_a_accCL", "grid", False, torch.float32, "channels_last"),  # atomic into a channels-last acc
-        ("triton_b", "rig", False, torch.float32, None),
-        ("triton_b_det", "rig", False, torch.float32, "det"),
-        ("triton_a_bf16", "grid", False, torch.bfloat16, None),
-        ("triton_b_bf16", "rig", False, torch.bfloat16, None),
-        ("triton_a_cl", "grid", True, torch.float32, None),
-        ("triton_b_cl", "rig", True, torch.float32, None),
-        ("triton_b_cl_det", "rig", True, torch.float32, "det"),
-        ("baseline", "baseline", False, torch.float32, None),
+        # name, kind, features channels-last, features dtype, volume dtype, backward (None / "det" / ACC_LAYOUT)
+        ("triton_a", "grid", False, f32, f32, None),
+        ("triton_a_det", "grid", False, f32, f32, "det"),
+        ("triton_a_accCL", "grid", False, f32, f32, "channels_last"),  # atomics into a channels-last acc
+        ("triton_b", "rig", False, f32, f32, None),
+        ("triton_b_det", "rig", False, f32, f32, "det"),
+        ("triton_a_bf16", "grid", False, f32, bf16, None),
+        ("triton_b_bf16", "rig", False, f32, bf16, None),
+        ("triton_a_cl", "grid", True, f32, f32, None),
+        ("triton_b_cl", "rig", True, f32, f32, None),
+        ("triton_b_cl_det", "rig", True, f32, f32, "det"),
+        # bfloat16 features too: the gather's 4 taps per output element halve as well
+        ("triton_a_bf16io", "grid", True, bf16, bf16, None),
+        ("triton_b_bf16io", "rig", True, bf16, bf16, None),
+        ("baseline", "baseline", False, f32, f32, None),
     ]
-    for name, kind, cl, odt, bwd in contenders:
-        row = {"B": B, "C": C, "contender": name, "out": str(odt).replace("torch.", ""), "cl": cl}
+    for name, kind, cl, fdt, odt, bwd in contenders:
+        row = {"B": B, "C": C, "contender": name, "features": f"{str(fdt)[6:]}{' cl' if cl else ''}",
+               "out": str(odt).replace("torch.", "")}
         mode = "rig" if kind == "rig" else "grid"
-        fwd_bytes = pb.floor_bytes(torch.float32, odt, mode)
-        fb_bytes = pb.floor_bytes(torch.float32, odt, mode, fb=True)
+        fwd_bytes = pb.floor_bytes(fdt, odt, mode)
+        fb_bytes = pb.floor_bytes(fdt, odt, mode, fb=True)
         row["floor_fwd_MB"], row["floor_fb_MB"] = fwd_bytes / 1e6, fb_bytes / 1e6
         if kind == "grid":
             def fwd(x, odt=odt):
@@ -410,9 +416,9 @@ def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[
         try:
             if bwd is None:  # the _det / _accCL variants differ from their parent in the backward only
                 with torch.no_grad():
-                    nxt = harness.rotating(feats[cl])
+                    nxt = harness.rotating(feats[cl, fdt])
                     _time(row, "fwd", lambda: fwd(nxt()))
-            leaves = [f.detach().requires_grad_() for f in feats[cl]]
+            leaves = [f.detach().requires_grad_() for f in feats[cl, fdt]]
             ctx = _Deterministic() if bwd == "det" else _Setting(ACC_LAYOUT=bwd or "features")
             with ctx:
                 _time(row, "fb", fb_fn(fwd, gs[odt], leaves))
@@ -430,13 +436,13 @@ def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[
         rows.append(row)
         print("row", {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
     if compile_ref:
-        row = {"B": B, "C": C, "contender": "compile_ref", "out": "float32", "cl": False}
+        row = {"B": B, "C": C, "contender": "compile_ref", "features": "float32", "out": "float32"}
         try:
             t0 = time.time()
             comp = torch.compile(lambda x: ref_mod.sweep_forward(x, grid6))
             with torch.no_grad():
-                _time(row, "fwd", (lambda n=harness.rotating(feats[False]): comp(n())))
-            leaves = [f.detach().requires_grad_() for f in feats[False]]
+                _time(row, "fwd", (lambda n=harness.rotating(feats[False, torch.float32]): comp(n())))
+            leaves = [f.detach().requires_grad_() for f in feats[False, torch.float32]]
             _time(row, "fb", fb_fn(comp, gs[torch.float32], leaves))
             row["compile_s"] = time.time() - t0
         except Exception as e:  # noqa: BLE001
@@ -515,9 +521,9 @@ def gpu_section(ctx) -> dict:
     return result
 
 
-COLUMNS = ["B", "C", "contender", "fwd_graph_ms", "fwd_graph_pct_copy", "fwd_graph_x_baseline", "fb_graph_ms",
+COLUMNS = ["B", "C", "contender", "features", "out", "fwd_graph_ms", "fwd_graph_pct_copy", "fwd_graph_x_baseline", "fb_graph_ms",
            "fb_graph_pct_copy", "fb_graph_x_baseline", "floor_fwd_MB", "floor_fb_MB"]
-WALL_COLUMNS = ["B", "C", "contender", "fwd_ms", "fwd_pct_copy", "fwd_x_baseline", "fb_ms", "fb_pct_copy",
+WALL_COLUMNS = ["B", "C", "contender", "features", "out", "fwd_ms", "fwd_pct_copy", "fwd_x_baseline", "fb_ms", "fb_pct_copy",
                 "fb_x_baseline", "fb_peak_extra_MB"]
 
 
@@ -541,10 +547,11 @@ def _targets(rows) -> list[str]:
             if fast and det:
                 out.append(f"B={B} C={C} {name} deterministic fwd+bwd {det / fast:.2f}x the fast one (target <= 2): "
                            f"{'MET' if det <= 2 * fast else 'missed'}")
-            f32, bf = get(name, "fwd_graph_ms"), get(name + "_bf16", "fwd_graph_ms")
-            if f32 and bf:
-                out.append(f"B={B} C={C} {name} bf16 volume {f32 / bf:.2f}x faster than fp32 (target 1.7): "
-                           f"{'MET' if f32 / bf >= 1.7 else 'missed'}")
+            for variant in ("_bf16", "_bf16io"):
+                f32, bf = get(name, "fwd_graph_ms"), get(name + variant, "fwd_graph_ms")
+                if f32 and bf:
+                    out.append(f"B={B} C={C} {name}{variant} volume {f32 / bf:.2f}x faster than fp32 (target 1.7): "
+                               f"{'MET' if f32 / bf >= 1.7 else 'missed'}")
     return out
 
 

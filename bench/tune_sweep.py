@@ -102,6 +102,28 @@ def compile_check() -> int:
                                   t_h=a["s_h"], t_w=a["s_w"]), flags, f"rig={rig} cl={cl}"))
         variants.append(("keys", k._sweep_keys_kernel, k._POINT_TILES, {"KEYS": "*i32", **geo},
                          dict(K=K, N=N, HW=HW, h=h, w=w, NPARAM=45, SENTINEL=K * h * w), flags, f"rig={rig}"))
+    # rarer specialisations: float64 / float16 grids, float64 volumes, C = 1, K = 1, per-batch grids
+    g64 = {"GRID": "*fp64", "CAMS": "*fp64", "Q": "*fp64", "RAYS": "*fp64"}
+    g16 = {"GRID": "*fp16", "CAMS": "*fp64", "Q": "*fp64", "RAYS": "*fp64"}
+    a_flags = {"RIG": False, "NCOEF": 1}
+    one = dict(K=1, C=1, N=7, HW=15, h=5, w=6, BPG=1, NPARAM=0, s_b=30, s_k=30, s_c=30, s_h=6, s_w=1)
+    variants += [
+        ("fwd", k._sweep_fwd_kernel, k._FWD_TILES, {"F": "*fp32", "OUT": "*fp64", **g64},
+         dict(K=K, C=C, N=N, HW=HW, h=h, w=w, BPG=B, NPARAM=0, **strides(False)), {**a_flags, "COORD64": True},
+         "grid f64 -> volume f64"),
+        ("fwd", k._sweep_fwd_kernel, k._FWD_TILES, {"F": "*fp16", "OUT": "*fp16", **g16}, one,
+         {**a_flags, "COORD64": False}, "grid f16, K = C = 1"),
+        ("atomic", k._sweep_bwd_atomic_kernel, k._BWD_ATOMIC_TILES, {"GRAD": "*bf16", "ACC": "*fp32", **g64},
+         dict(B=3, K=K, C=7, N=N, HW=HW, W=W, h=h, w=w, BPG=1, NPARAM=0, g_b=K * 7 * N * HW, g_c=N * HW, g_n=HW,
+              g_h=W, g_w=1, a_b=K * 7 * h * w, a_k=7 * h * w, a_c=h * w, a_h=w, a_w=1),
+         {**a_flags, "COORD64": True}, "grid f64, grad bf16, C = 7"),
+        ("gather", k._sweep_bwd_gather_kernel, k._BWD_GATHER_TILES,
+         {"DF": "*fp16", "GRAD": "*fp16", "ROWPTR": "*i64", "ENT": "*i64", **g16},
+         dict(K=1, C=1, N=7, HW=15, W=5, h=5, w=6, BPG=1, NPARAM=0, g_b=105, g_c=105, g_n=15, g_h=5, g_w=1,
+              t_b=30, t_k=30, t_c=30, t_h=6, t_w=1), {**a_flags, "COORD64": False}, "grid f16, K = C = 1"),
+        ("keys", k._sweep_keys_kernel, k._POINT_TILES, {"KEYS": "*i64", **g64},
+         dict(K=K, N=N, HW=HW, h=h, w=w, NPARAM=0, SENTINEL=2**33), {**a_flags, "COORD64": True}, "int64 keys"),
+    ]
     variants.append(("proj", k._project_kernel, k._POINT_TILES, {"OUT": "*fp32", "CAMS": "*fp64", "Q": "*fp64",
                                                                  "RAYS": "*fp64"},
                      dict(N=N, HW=HW, NPARAM=45), {"NCOEF": 18}, ""))

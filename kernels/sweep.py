@@ -532,7 +532,7 @@ _FWD_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_P", "BLOCK_D", "C_OUTER", "num
 # Atomic backward: BLOCK_D is the run over which a slot's sum is kept before it is added (1: a
 # plain scatter, the baseline of the run-length idea).
 _BWD_ATOMIC_TILES = _tiles(("BLOCK_C", "BLOCK_P", "BLOCK_D", "num_warps"), [
-    (8, 128, 8, 4), (16, 128, 8, 4), (8, 128, 16, 4), (4, 128, 16, 4), (8, 128, 1, 4), (8, 256, 8, 8)])
+    (8, 128, 8, 4), (8, 128, 16, 4), (4, 128, 16, 4), (8, 128, 1, 4), (8, 256, 8, 8), (4, 256, 16, 8)])
 _BWD_GATHER_TILES = _tiles(("BLOCK_B", "BLOCK_C", "BLOCK_J", "num_warps"), [
     (1, 8, 128, 4), (1, 16, 128, 4), (4, 4, 128, 4), (2, 8, 128, 4), (1, 8, 64, 2), (1, 16, 256, 8)])
 _POINT_TILES = _tiles(("BLOCK_P", "BLOCK_D", "num_warps"), [(128, 4, 4), (256, 2, 4)])
