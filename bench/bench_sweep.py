@@ -206,16 +206,7 @@ def _check_correctness(seed) -> list[dict]:
                 row["S"] = tolerance_check("S", out, ref_mod.sweep_forward(F, grid, odt),
                                            ref_mod.sweep_forward(F.double(), grid.double()))
                 gr = torch.randn(out.shape, device=DEVICE, generator=g).to(odt)
-                ref = ref_mod.sweep_backward(gr, grid, h, w, dtype)
-                ref64 = ref_mod.sweep_backward(gr.double(), grid.double(), h, w)
-                scale = ref_mod.sweep_backward(gr.double().abs(), grid.double(), h, w)
-                for path in ("atomic", "gather"):
-                    if mode == "rig":
-                        dF = k.sweep_rig_backward(gr, cams, q64, rays, h, w, dtype, cl, path=path)
-                    else:
-                        dF = k.sweep_backward(gr, grid, h, w, dtype, cl, path=path)
-                    assert dF.dtype == dtype and (dF.stride(2) == 1) == cl, "gradient dtype/layout"
-                    row[f"dF_{path}"] = tolerance_check(f"dF ({path})", dF, ref, ref64, scale=scale)
+                _check_backward(row, gr, grid, (cams, q64, rays) if mode == "rig" else (grid,), h, w, dtype, cl)
                 row["ok"] = row.get("equals_grid_mode", True)
             except AssertionError as e:
                 row["ok"] = False
@@ -223,6 +214,20 @@ def _check_correctness(seed) -> list[dict]:
             rows.append(row)
             print("correctness", row, flush=True)
     return rows
+
+
+def _check_backward(row, gr, grid, geom, h, w, dtype, cl):
+    """Both backward paths against the reference (geom: (grid,) or the packed rig)."""
+    from fastsweep.kernels import sweep as k
+
+    ref = ref_mod.sweep_backward(gr, grid, h, w, dtype)
+    ref64 = ref_mod.sweep_backward(gr.double(), grid.double(), h, w)
+    scale = ref_mod.sweep_backward(gr.double().abs(), grid.double(), h, w)  # Σ|terms|: the sum's condition
+    bwd = k.sweep_backward if len(geom) == 1 else k.sweep_rig_backward
+    for path in ("atomic", "gather"):
+        dF = bwd(gr, *geom, h, w, dtype, cl, path=path)
+        assert dF.dtype == dtype and (dF.stride(2) == 1) == cl, "gradient dtype/layout"
+        row[f"dF_{path}"] = tolerance_check(f"dF ({path})", dF, ref, ref64, scale=scale)
 
 
 def check_determinism(pb: Problem) -> dict:
@@ -269,15 +274,9 @@ def check_chosen(pb: Problem) -> list[dict]:
             row["S"] = tolerance_check("S", out, ref_mod.sweep_forward(F, grid6, odt), S64)
             del out
             gr = torch.randn(S64.shape, device=DEVICE, generator=g).to(odt)
-            ref64 = ref_mod.sweep_backward(gr.double(), grid6, pb.h, pb.w)
-            ref = ref_mod.sweep_backward(gr, grid6, pb.h, pb.w, torch.float32)
-            scale = ref_mod.sweep_backward(gr.double().abs(), grid6, pb.h, pb.w)
-            for path in ("atomic", "gather"):
-                bwd = k.sweep_backward if mode == "grid" else k.sweep_rig_backward
-                dF = bwd(gr, *pb.geom(mode), pb.h, pb.w, torch.float32, path=path)
-                row[f"dF_{path}"] = tolerance_check(f"dF ({path})", dF, ref, ref64, scale=scale)
+            _check_backward(row, gr, grid6, pb.geom(mode), pb.h, pb.w, torch.float32, False)
             row["ok"] = True
-            del gr, ref64, ref, scale, dF
+            del gr
         except AssertionError as e:
             row["ok"] = False
             row["error"] = str(e)

@@ -120,6 +120,26 @@ def sweep_rig_args(features: torch.Tensor, rig, inverse_depths, size, stride, ph
     return rig, q, (int(size[0]), int(size[1])), int(stride), phi
 
 
+def sweep_packed_args(cameras, inverse_depths, rays, K: int, device) -> None:
+    """Mode (b)'s packed inputs: cameras ``(K, P)``, inverse depths ``(D,)``, rays ``(H, W, 3)``,
+    all float64 on the features' device (``fastsweep.reference.sweep.pack_rig``, ``fs.equirect_rays``)."""
+    from fastsweep.reference.sweep import COEF
+
+    for name, t in (("cameras", cameras), ("inverse_depths", inverse_depths), ("rays", rays)):
+        if not isinstance(t, torch.Tensor):
+            raise TypeError(f"{name}: expected a float64 tensor, got {type(t).__name__}")
+    if cameras.ndim != 2 or cameras.shape[0] != K or cameras.shape[1] <= COEF or cameras.dtype != torch.float64:
+        raise ValueError(f"cameras: expected the packed rig (K={K}, >{COEF}) float64 (reference.sweep.pack_rig), "
+                         f"got {_shape(cameras)} {cameras.dtype}")
+    if inverse_depths.ndim != 1 or inverse_depths.dtype != torch.float64:
+        raise ValueError(f"inverse_depths: expected (D,) float64, got {_shape(inverse_depths)} {inverse_depths.dtype}")
+    if rays.ndim != 3 or rays.shape[-1] != 3 or rays.dtype != torch.float64:
+        raise ValueError(f"rays: expected (H, W, 3) float64 (fs.equirect_rays), got {_shape(rays)} {rays.dtype}")
+    for name, t in (("cameras", cameras), ("inverse_depths", inverse_depths), ("rays", rays)):
+        if t.device != torch.device(device):
+            raise ValueError(f"{name}: expected device {device} like the features, got {t.device}")
+
+
 def confidence_args(V) -> torch.Tensor:
     check_float("V", V, "(B, D, H, W)")
     if V.ndim != 4:

@@ -261,6 +261,15 @@ def _row_tile(BLOCK_B: tl.constexpr, BLOCK_C: tl.constexpr):
 
 
 @triton.jit
+def _row_block(b0, c0, ob, oc, g, k, BPG, C, s_b, s_k, s_c):
+    # the block's rows: batch b (of grid batch g), channel cc, their mask and feature offsets
+    bb = b0 + ob
+    b = g * BPG + bb
+    cc = c0 + oc
+    return b, cc, (bb < BPG) & (cc < C), b * s_b + k * s_k + cc * s_c
+
+
+@triton.jit
 def _point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
     # grid = (pixel tiles, sphere chunks, ...); int64 from here on
     pix = tl.program_id(0).to(tl.int64) * BLOCK_P + tl.arange(0, BLOCK_P).to(tl.int64)
@@ -313,12 +322,8 @@ def _sweep_fwd_kernel(
     ob, oc = _row_tile(BLOCK_B, BLOCK_C)
     if C_OUTER:
         for b0 in range(0, BPG, BLOCK_B):
-            bb = b0 + ob
-            b = g * BPG + bb
             for c0 in range(0, C, BLOCK_C):
-                cc = c0 + oc
-                mrows = (bb < BPG) & (cc < C)
-                rows = b * s_b + k * s_k + cc * s_c
+                b, cc, mrows, rows = _row_block(b0, c0, ob, oc, g, k, BPG, C, s_b, s_k, s_c)
                 for i in range(d0, d1):
                     o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = _fwd_taps(
                         GRID, CAM, Q, RAYS, (kg * N + i) * HW + pix, i, pix, mask_p, h, w, s_h, s_w, RIG, COORD64,
@@ -330,12 +335,8 @@ def _sweep_fwd_kernel(
             o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = _fwd_taps(
                 GRID, CAM, Q, RAYS, (kg * N + i) * HW + pix, i, pix, mask_p, h, w, s_h, s_w, RIG, COORD64, NCOEF)
             for b0 in range(0, BPG, BLOCK_B):
-                bb = b0 + ob
-                b = g * BPG + bb
                 for c0 in range(0, C, BLOCK_C):
-                    cc = c0 + oc
-                    mrows = (bb < BPG) & (cc < C)
-                    rows = b * s_b + k * s_k + cc * s_c
+                    b, cc, mrows, rows = _row_block(b0, c0, ob, oc, g, k, BPG, C, s_b, s_k, s_c)
                     _fwd_rows(F, OUT, rows, mrows, (((b * K + k) * C + cc) * N + i) * HW, pix, mask_p,
                               o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11)
 
@@ -465,11 +466,8 @@ def _sweep_bwd_gather_kernel(
     CAM = CAMS + k * NPARAM
     ob, oc = _row_tile(BLOCK_B, BLOCK_C)
     for b0 in range(0, BPG, BLOCK_B):
-        bb = b0 + ob
-        b = g * BPG + bb
         for c0 in range(0, C, BLOCK_C):
-            cc = c0 + oc
-            mrows = (bb < BPG) & (cc < C)
+            b, cc, mrows, rows = _row_block(b0, c0, ob, oc, g, k, BPG, C, t_b, t_k, t_c)
             grow = b * g_b + (k * C + cc) * g_c
             acc = tl.zeros([BLOCK_J, BLOCK_B * BLOCK_C], tl.float32)
             for e in range(0, n_max):
@@ -489,7 +487,6 @@ def _sweep_bwd_gather_kernel(
                 goff = i * g_n + (pix // W) * g_h + (pix % W) * g_w
                 gr = tl.load(GRAD + goff[:, None] + grow[None, :], mask=me[:, None] & mrows[None, :], other=0.0)
                 acc += wgt[:, None] * gr.to(tl.float32)
-            rows = b * t_b + k * t_k + cc * t_c
             tl.store(DF + dst[:, None] + rows[None, :], acc.to(DF.dtype.element_ty), mask=mj[:, None] & mrows[None, :])
 
 
@@ -589,17 +586,8 @@ def _grid_sampling(grid: torch.Tensor, B: int, K: int) -> _Sampling:
 
 
 def _rig_sampling(cameras, inverse_depths, rays, device) -> _Sampling:
-    if cameras.ndim != 2 or cameras.shape[1] <= COEF or cameras.dtype != torch.float64:
-        raise ValueError(f"cameras: expected the packed rig (K, >{COEF}) float64 (reference.sweep.pack_rig), "
-                         f"got {tuple(cameras.shape)} {cameras.dtype}")
-    if inverse_depths.ndim != 1 or inverse_depths.dtype != torch.float64:
-        raise ValueError(f"inverse_depths: expected (N,) float64, got {tuple(inverse_depths.shape)} "
-                         f"{inverse_depths.dtype}")
-    if rays.ndim != 3 or rays.shape[-1] != 3 or rays.dtype != torch.float64:
-        raise ValueError(f"rays: expected (H, W, 3) float64 (fs.equirect_rays), got {tuple(rays.shape)} {rays.dtype}")
-    for name, t in (("cameras", cameras), ("inverse_depths", inverse_depths), ("rays", rays)):
-        if t.device != device:
-            raise ValueError(f"{name}: expected device {device} like the features, got {t.device}")
+    K = cameras.shape[0] if isinstance(cameras, torch.Tensor) and cameras.ndim == 2 else -1
+    _validate.sweep_packed_args(cameras, inverse_depths, rays, K, device)
     return _Sampling(cameras=cameras.contiguous(), inverse_depths=inverse_depths.contiguous(),
                      rays=rays.contiguous())
 

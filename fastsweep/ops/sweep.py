@@ -276,15 +276,7 @@ def sweep_packed(features, cameras: Tensor, inverse_depths: Tensor, rays: Tensor
     :class:`fastsweep.nn.SphericalSweep` keeps as buffers)."""
     F = _validate.sweep_features(features)
     out_dtype = _validate.sweep_out_dtype(out_dtype, F)
-    if cameras.ndim != 2 or cameras.shape[0] != F.shape[1] or cameras.dtype != torch.float64:
-        raise ValueError(f"cameras: expected the packed rig (K={F.shape[1]}, P) float64, got "
-                         f"{tuple(cameras.shape)} {cameras.dtype}")
-    if inverse_depths.ndim != 1 or inverse_depths.dtype != torch.float64:
-        raise ValueError(f"inverse_depths: expected (D,) float64, got {tuple(inverse_depths.shape)} "
-                         f"{inverse_depths.dtype}")
-    if rays.ndim != 3 or rays.shape[-1] != 3 or rays.dtype != torch.float64:
-        raise ValueError(f"rays: expected (H, W, 3) float64, got {tuple(rays.shape)} {rays.dtype}")
-    _validate.same_device(features=F, cameras=cameras, inverse_depths=inverse_depths, rays=rays)
+    _validate.sweep_packed_args(cameras, inverse_depths, rays, F.shape[1], F.device)
     if plain_eager(F, cameras, inverse_depths, rays):
         return _Eager.apply(F, out_dtype, cameras, inverse_depths, rays)
     return _rig_op(F, cameras, inverse_depths, rays, out_dtype)
