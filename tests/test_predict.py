@@ -265,3 +265,26 @@ def test_stitched_panorama_at_the_true_depth_is_the_scene():
     assert float(err.median()) < 0.02 and float((err < 0.05).float().mean()) > 0.85
     wrong = (stitch_panorama(frame.rig, frame.images, frame.masks, 0.6 * gt["index"], D) - gt["colour"]).abs()
     assert float(wrong.mean(0).median()) > 3 * float(err.median())
+
+
+def test_the_shipped_model_works_out_of_the_box(tmp_path):
+    """The model in the package (fastsweep/models) loads with its checksum, predicts on a real
+    capture, and is a trained network: on held-out synthetic scenes its index error is far below
+    what the same architecture reaches untrained (~23 % MAE at these sizes)."""
+    info = models.model_info()
+    assert info.installed, "the shipped model's weights are missing from fastsweep/models"
+    net = models.load_pretrained()
+    assert not net.training and net.config["base_channels"] in (4, 8)
+    from fastsweep.evaluate import evaluate_network
+
+    H, W = net.config["size"]
+    batch = fsdata.synthetic_batch(net.rig, fsdata.validation_seeds(2), (H, W), net.config["num_indices"])
+    with torch.no_grad():
+        res = evaluate_network(net, [batch], plane_fit=False)
+    assert res["measures"]["mae"] < 8.0, res["measures"]
+    cfg = sample_config("itbt_sample")
+    assert main(["predict", "--data", str(cfg.parent), "--out", str(tmp_path / "pred"), "--frames", "1",
+                 "--device", "cpu"]) == 0
+    conf = np.load(tmp_path / "pred" / "00001" / "confidence.npy")
+    assert conf.shape == (H, W) and np.isfinite(conf).all() and 0 < conf.min() and conf.max() < 1
+    assert (tmp_path / "pred" / "00001" / "points.ply").stat().st_size > 1000
