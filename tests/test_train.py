@@ -5,6 +5,8 @@ combined batch."""
 import json
 import math
 import os
+import sys
+import traceback
 import socket
 
 import pytest
@@ -158,6 +160,7 @@ def _ddp_worker(rank, world, port, out_dir, cfg_kwargs):
                        "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank)})
     torch.set_num_threads(1)
     torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    code = 1
     try:
         cfg = TrainConfig(out=out_dir, **cfg_kwargs)
         dist = _Dist(rank=rank, world=world, local_rank=rank)
@@ -176,8 +179,18 @@ def _ddp_worker(rank, world, port, out_dir, cfg_kwargs):
                        os.path.join(out_dir, "ddp_grads.pt"))
         # and the trainer itself under the torchrun environment: rank 0 writes, world size 2
         train(dataclasses_replace(cfg, steps=2, log_every=1, val_scenes=1, ckpt_every=0))
+        torch.distributed.barrier()
+        code = 0
+    except BaseException:
+        traceback.print_exc()
     finally:
-        torch.distributed.destroy_process_group()
+        # Leave without the interpreter's teardown: freeing DDP's Reducer after the process group
+        # can deadlock in ProcessGroupGloo's destructor (it joins a gloo worker thread that waits
+        # for the GIL the dealloc holds; seen once in CI as a hang). The results are on disk, and
+        # mp.spawn reads the exit code: 0 done, 1 failed (the traceback is printed above).
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
 
 
 def dataclasses_replace(cfg, **kw):
