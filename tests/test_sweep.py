@@ -98,7 +98,9 @@ def test_reference_list_features_and_dtypes():
     assert torch.equal(a, b) and a.dtype == torch.float32
     half = fs.reference.sweep([f.half() for f in feats], grid)
     assert half.dtype == torch.float16
-    assert torch.allclose(half.float(), a, atol=2e-2)
+    # float16 rounds each tap's input and the sum once: per element at most eps16·(Σ w·|f| + |S|)
+    taps = fs.reference.sweep([f.abs() for f in feats], grid)
+    assert bool(((half.float() - a).abs() <= 2.0 ** -10 * (taps + a.abs())).all())
     assert fs.reference.sweep(feats, grid, out_dtype=torch.bfloat16).dtype == torch.bfloat16
 
 
