@@ -36,7 +36,7 @@ import torch.nn.functional as F
 
 import fastsweep as fs
 from bench import harness
-from fastsweep import _validate
+from fastsweep import checks
 from fastsweep.testing import tolerance_check
 
 H, W, D = 160, 640, 96
@@ -191,7 +191,7 @@ def _grads(fn, vols, idx, g):
 def _compare(name, vols, idx, g, result, row):
     """result = (out, grads) of the kernels; the reference in the same dtype and in float64."""
     out, grads = result
-    rs = _validate.resample_args(vols, idx)[2]
+    rs = checks.resample_args(vols, idx)[2]
     ref = fs.reference.resample(vols, idx)
     ref64 = fs.reference.resample([v.double() for v in vols], idx.double())
     rv, ri = fs.reference.resample_backward(g, vols, idx, rs)
@@ -457,9 +457,9 @@ BAND_COLUMNS = ["B", "voxel_bytes", "out_bytes", "baseline_max_err", "band_r2_me
 
 
 def summary(result: dict) -> str:
-    checks = result["correctness"]
+    rows = result["correctness"]
     tiles = result.get("tiles_correct", [])
-    lines = ["correctness: " + ("all ok" if all(r["ok"] for r in checks) else str([r for r in checks if not r["ok"]])),
+    lines = ["correctness: " + ("all ok" if all(r["ok"] for r in rows) else str([r for r in rows if not r["ok"]])),
              "every tile: " + ("all ok" if all(r["ok"] for r in tiles) else str([r for r in tiles if not r["ok"]])),
              f"default index-gradient path: {result.get('default_index_grad')}"]
     for name, cfgs in result.get("chosen_tiles", {}).items():

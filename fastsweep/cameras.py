@@ -22,7 +22,7 @@ from typing import Sequence
 
 import torch
 
-from . import _validate
+from .dtypes import acc_dtype
 
 __all__ = [
     "CameraModel",
@@ -106,7 +106,7 @@ class CameraModel:
         raise NotImplementedError
 
     def _params(self, like: torch.Tensor, *names: str):
-        dt = _validate.acc_dtype(like)
+        dt = acc_dtype(like)
         return [getattr(self, n).to(device=like.device, dtype=dt) for n in names]
 
     def valid_mask(self, stride: int = 1, device=None) -> torch.Tensor:
@@ -172,7 +172,7 @@ class OCamModel(CameraModel):
         """Camera-frame points ``(..., 3)`` -> pixels ``(..., 2)`` ``(u, v)``, NaN outside the FoV."""
         points = _check_points("points", points, 3)
         out_dtype = points.dtype
-        p = points.to(_validate.acc_dtype(points))
+        p = points.to(acc_dtype(points))
         (a,) = self._params(p, "inv_poly")
         c, d, e = self.affine
         row_c, col_c = self.center
@@ -214,7 +214,7 @@ class OCamModel(CameraModel):
         """
         uv = _check_points("uv", uv, 2)
         out_dtype = uv.dtype
-        q = uv.to(_validate.acc_dtype(uv))
+        q = uv.to(acc_dtype(uv))
         x, y = self._undo_affine(q)
         rho = torch.sqrt(x * x + y * y)
         a, p = self._params(q, "inv_poly", "poly")
@@ -327,7 +327,7 @@ class KannalaBrandtModel(CameraModel):
         """Camera-frame points ``(..., 3)`` -> pixels ``(..., 2)``, NaN outside ``max_fov``."""
         points = _check_points("points", points, 3)
         out_dtype = points.dtype
-        p = points.to(_validate.acc_dtype(points))
+        p = points.to(acc_dtype(points))
         (c,) = self._params(p, "coeffs")
         X, Y, Z = p.unbind(-1)
         r = torch.sqrt(X * X + Y * Y)
@@ -347,7 +347,7 @@ class KannalaBrandtModel(CameraModel):
         """Pixels ``(..., 2)`` -> unit rays ``(..., 3)``, NaN outside ``max_fov``."""
         uv = _check_points("uv", uv, 2)
         out_dtype = uv.dtype
-        q = uv.to(_validate.acc_dtype(uv))
+        q = uv.to(acc_dtype(uv))
         (c,) = self._params(q, "coeffs")
         u, v = q.unbind(-1)
         yd = (v - self.cy) / self.fy
@@ -441,7 +441,7 @@ class Rig:
     def _pose(self, k: int, like: torch.Tensor):
         if not 0 <= k < len(self):
             raise IndexError(f"k: camera index {k} out of range for a rig of {len(self)} cameras")
-        dt = _validate.acc_dtype(like)
+        dt = acc_dtype(like)
         return (self.rotations[k].to(like.device, dt), self.translations[k].to(like.device, dt))
 
     def rig_to_camera(self, k: int, p_rig: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,7 @@ import math
 
 import torch
 
-from . import _validate
+from . import checks
 from .cameras import Rig
 
 __all__ = [
@@ -195,7 +195,7 @@ def normals_from_index_plane_fit(index: torch.Tensor, num_indices: int, min_dept
     are left out of every window they fall in. Differentiable in ``index`` where defined (the
     undefined pixels get a zero gradient, never NaN).
     """
-    _validate.check_float("index", index, "(B, H, W)")
+    checks.check_float("index", index, "(B, H, W)")
     if index.ndim != 3:
         raise ValueError(f"index: expected shape (B, H, W), got {tuple(index.shape)}")
     if window < 3 or window % 2 == 0:

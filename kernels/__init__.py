@@ -1,5 +1,5 @@
 """Triton kernels and their launchers (installed as ``fastsweep.kernels``).
 
 Importing a submodule imports triton: set ``TRITON_INTERPRET=1`` before that to run the kernels
-on CPU tensors (tests do this; see ``fastsweep._backend``).
+on CPU tensors (tests do this; see ``fastsweep.backend``).
 """

@@ -25,8 +25,8 @@ import torch
 import triton
 import triton.language as tl
 
-from fastsweep import _validate
-from fastsweep.kernels._tuning import INTERPRET, Tuned
+from fastsweep import checks
+from fastsweep.kernels.tuning import INTERPRET, Tuned
 
 
 def _tiles(triples):
@@ -223,7 +223,7 @@ def _layout(t: torch.Tensor) -> str:
 
 
 def _check_kernel_input(V: torch.Tensor) -> None:
-    _validate.confidence_args(V)
+    checks.confidence_args(V)
     if V.dtype not in (torch.float16, torch.bfloat16, torch.float32):
         raise TypeError(f"V: the Triton kernel takes float16/bfloat16/float32 (B, D, H, W), got {V.dtype}")
     if V.device.type != "cuda" and not INTERPRET:

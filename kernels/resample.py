@@ -35,8 +35,8 @@ import torch
 import triton
 import triton.language as tl
 
-from fastsweep import _validate
-from fastsweep.kernels._tuning import INTERPRET, Tuned
+from fastsweep import checks
+from fastsweep.kernels.tuning import INTERPRET, Tuned
 
 # Levels per launch: each level's code is unrolled into the kernel, so the cap bounds its size and
 # compile time; more levels are served by several launches (see the launchers).
@@ -425,7 +425,7 @@ def _tiles(names, rows):
     return [dict(zip(names, row)) for row in rows]
 
 
-# Candidates for the tuner (kernels/_tuning.py), timed once per problem key on the device.
+# Candidates for the tuner (kernels/tuning.py), timed once per problem key on the device.
 # Tiles with one pixel and several channels per thread: the eight tap offsets are shared by the
 # thread's channels (sm_90 build: 34–38 instructions per output element, 128–168 registers, no
 # spills; tiles with several pixels per thread need 50–70).
@@ -553,7 +553,7 @@ def resample_forward(volumes, index: torch.Tensor, reductions, wrap_x: bool = Tr
     four depths per voxel column and channel for the benchmark's smooth map (a quarter of the
     output's bytes there).
     """
-    volumes, index, rs = _validate.resample_args(volumes, index, reductions)
+    volumes, index, rs = checks.resample_args(volumes, index, reductions)
     _check_kernel_input(volumes, index, rs)
     B, H, W = index.shape
     C_tot = sum(v.shape[1] for v in volumes)
@@ -643,7 +643,7 @@ def resample_backward(grad: torch.Tensor, volumes, index: torch.Tensor, reductio
     4 bytes per pixel written, plus with "separate" one more read of the incoming gradient and the
     8 taps per element (the forward's voxels).
     """
-    volumes, index, rs = _validate.resample_args(volumes, index, reductions)
+    volumes, index, rs = checks.resample_args(volumes, index, reductions)
     _check_kernel_input(volumes, index, rs)
     B, H, W = index.shape
     C_tot = sum(v.shape[1] for v in volumes)

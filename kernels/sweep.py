@@ -37,8 +37,8 @@ import torch
 import triton
 import triton.language as tl
 
-from fastsweep import _validate
-from fastsweep.kernels._tuning import INTERPRET, Tuned
+from fastsweep import checks
+from fastsweep.kernels.tuning import INTERPRET, Tuned
 from fastsweep.reference.sweep import COEF, INTRINSICS, MODEL, STRIDE, THETA_MAX, R, T
 
 #: the backward used outside deterministic mode: "atomic" or "gather" (the GPU check times both)
@@ -587,7 +587,7 @@ def _grid_sampling(grid: torch.Tensor, B: int, K: int) -> _Sampling:
 
 def _rig_sampling(cameras, inverse_depths, rays, device) -> _Sampling:
     K = cameras.shape[0] if isinstance(cameras, torch.Tensor) and cameras.ndim == 2 else -1
-    _validate.sweep_packed_args(cameras, inverse_depths, rays, K, device)
+    checks.sweep_packed_args(cameras, inverse_depths, rays, K, device)
     return _Sampling(cameras=cameras.contiguous(), inverse_depths=inverse_depths.contiguous(),
                      rays=rays.contiguous())
 
@@ -644,7 +644,7 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     and channels-last are the fast ones); grid ``(K, N, H, W, 2)`` or ``(G, K, N, H, W, 2)``
     (G ∈ {1, B}), any float dtype (float64 grids interpolate in float64), NaN = invalid
     -> ``(B, K·C, N, H, W)`` in ``out_dtype`` (default the features'), accumulated in float32."""
-    _validate.same_device(features=features, grid=grid)
+    checks.same_device(features=features, grid=grid)
     return _forward(features, _grid_sampling(grid, features.shape[0], features.shape[1]), out_dtype)
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import torch
 
-from fastsweep import _validate
+from fastsweep import checks
 from fastsweep.types import SoftArgmaxOutput
 
 
@@ -43,7 +43,7 @@ def _shifted(X: torch.Tensor):
 def probabilities(V: torch.Tensor) -> torch.Tensor:
     """``P_d = exp(V_d − ℓ)`` ``(B, D, H, W)`` (float32, float64 for float64 V), computed as
     ``e^{V−m}/Σ e^{V−m}``; NaN over a pixel without a finite distribution."""
-    X = _validate.confidence_args(V).to(_validate.acc_dtype(V))
+    X = checks.confidence_args(V).to(checks.acc_dtype(V))
     _, finite, _, E, s = _shifted(X)
     return torch.where(finite, E / s, torch.full_like(E, float("nan")))
 
@@ -73,8 +73,8 @@ def softargmax_confidence(V: torch.Tensor, lambda_v: float = 0.5) -> SoftArgmaxO
         float64 V). Differentiable in V through plain ops, to any order (``prob_at_index`` and
         ``logsumexp`` are detached measures).
     """
-    V = _validate.confidence_args(V)
-    X = V.to(_validate.acc_dtype(V))
+    V = checks.confidence_args(V)
+    X = V.to(checks.acc_dtype(V))
     D = X.shape[1]
     m, finite, Z, E, s = _shifted(X)
     P = E / s
@@ -106,7 +106,7 @@ def softargmax_confidence_backward(V: torch.Tensor, index: torch.Tensor, expecta
     V ``(B, D, H, W)``; saved d̂, v̂, ĉ, ℓ and the incoming gradients ``(B, H, W)`` (a gradient may
     be None: that output took no part in the loss). Returns dV ``(B, D, H, W)`` in V's dtype.
     """
-    X = V.to(_validate.acc_dtype(V))
+    X = V.to(checks.acc_dtype(V))
     D = X.shape[1]
     zero = torch.zeros_like(index, dtype=X.dtype)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import torch
 
-from fastsweep import _validate
+from fastsweep import checks
 
 
 def _axis_taps(coord: torch.Tensor, n: int, wrap: bool):
@@ -36,7 +36,7 @@ def _level_taps(shape, index: torch.Tensor, r: int, wrap_x: bool):
     """Taps of one level: eight (flat_index (B, H·W), weight, d weight/d index) triples."""
     _, _, Di, Hi, Wi = shape
     B, H, W = index.shape
-    acc = _validate.acc_dtype(index)
+    acc = checks.acc_dtype(index)
     dev = index.device
     z = index.to(acc) / r
     y = (torch.arange(H, dtype=acc, device=dev) / r).view(1, H, 1).expand(B, H, W)
@@ -61,7 +61,7 @@ def resample_forward(volumes: list[torch.Tensor], index: torch.Tensor, reduction
     outs = []
     for vol, r in zip(volumes, reductions):
         C = vol.shape[1]
-        acc = _validate.acc_dtype(vol)
+        acc = checks.acc_dtype(vol)
         flat = vol.reshape(B, C, -1).to(acc)
         out = flat.new_zeros((B, C, H * W))
         for idx, wgt, _ in _level_taps(vol.shape, index, r, wrap_x):
@@ -75,7 +75,7 @@ def resample_backward(grad: torch.Tensor, volumes: list[torch.Tensor], index: to
     """Gradients of :func:`resample_forward`: grad ``(B, ΣC_i, H, W)`` ->
     (``[(B, C_i, D_i, H_i, W_i)]`` in the volumes' dtype, ``(B, H, W)`` in the index's dtype)."""
     B, H, W = index.shape
-    acc = _validate.acc_dtype(index)
+    acc = checks.acc_dtype(index)
     g_index = torch.zeros((B, H * W), dtype=acc, device=index.device)
     g_vols = []
     c0 = 0
@@ -105,5 +105,5 @@ def resample(volumes, index: torch.Tensor, wrap_x: bool = True, reductions=None)
     Returns:
         ``(B, ΣC_i, H, W)`` in the volumes' dtype.
     """
-    volumes, index, rs = _validate.resample_args(volumes, index, reductions)
+    volumes, index, rs = checks.resample_args(volumes, index, reductions)
     return resample_forward(volumes, index, rs, wrap_x)

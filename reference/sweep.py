@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from fastsweep import _validate
+from fastsweep import checks
 
 
 def bilinear_taps(grid: torch.Tensor, h: int, w: int):
@@ -30,7 +30,7 @@ def bilinear_taps(grid: torch.Tensor, h: int, w: int):
         flattened map (clamped into range), the weight in the grid's computation dtype (0 for a
         tap outside the map) and whether the tap lies inside the map.
     """
-    g = grid.to(_validate.acc_dtype(grid))
+    g = grid.to(checks.acc_dtype(grid))
     u, v = g.unbind(-1)
     valid = torch.isfinite(u) & torch.isfinite(v)
     # Any coordinate beyond one pixel outside the map has both taps outside: clamping there keeps
@@ -58,7 +58,7 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     """
     B, K, C, h, w = features.shape
     G, _, D, H, W, _ = grid.shape
-    acc = _validate.acc_dtype(features)
+    acc = checks.acc_dtype(features)
     out = features.new_zeros((B, K, C, D * H * W), dtype=acc)
     for k in range(K):
         fk = features[:, k].reshape(B, C, h * w).to(acc)
@@ -76,7 +76,7 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
     B, KC, D, H, W = grad.shape
     G, K = grid.shape[:2]
     C = KC // K
-    acc = _validate.acc_dtype(grad)
+    acc = checks.acc_dtype(grad)
     g = grad.reshape(B, K, C, D * H * W).to(acc)
     out = grad.new_zeros((B, K, C, h * w), dtype=acc)
     for k in range(K):
@@ -100,10 +100,10 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
     Returns:
         ``(B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels.
     """
-    F = _validate.sweep_features(features)
-    out_dtype = _validate.sweep_out_dtype(out_dtype, F)
+    F = checks.sweep_features(features)
+    out_dtype = checks.sweep_out_dtype(out_dtype, F)
     if grid is None:
-        rig, q, (H, W), stride, phi_max_deg = _validate.sweep_rig_args(F, rig, inverse_depths, size, stride,
+        rig, q, (H, W), stride, phi_max_deg = checks.sweep_rig_args(F, rig, inverse_depths, size, stride,
                                                                         phi_max_deg)
         from fastsweep.geometry import sweep_grid
 
@@ -111,7 +111,7 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
                           device=F.device)
     elif rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
-    F, grid = _validate.sweep_args(F, grid)
+    F, grid = checks.sweep_args(F, grid)
     return sweep_forward(F, grid, out_dtype)
 
 
@@ -145,7 +145,7 @@ def pack_rig(rig, stride: int = 1) -> torch.Tensor:
             row[MODEL] = KANNALA_BRANDT
             row[INTRINSICS:INTRINSICS + 5] = torch.tensor([cam.fx, cam.fy, cam.cx, cam.cy, cam.alpha],
                                                           dtype=torch.float64)
-        else:  # checked by _validate.sweep_rig_args; kept for direct callers
+        else:  # checked by checks.sweep_rig_args; kept for direct callers
             raise TypeError(f"rig.cameras[{k}]: in-kernel projection supports OCamModel and KannalaBrandtModel, "
                             f"got {type(cam).__name__} (use fs.sweep_grid and the grid mode)")
         row[RVEC:RVEC + 3] = rig.poses[k, :3]

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 import fastsweep as fs
 import fastsweep.nn as fnn
-from fastsweep import _validate
+from fastsweep import checks
 from conftest import requires_triton, tolerance_check
 
 
@@ -185,7 +185,7 @@ def check_backward(vols, idx, wrap_x, mode, reductions=None, seed=1):
     float64; returns them."""
     from fastsweep.kernels import resample as K
 
-    _, idx, rs = _validate.resample_args(vols, idx, reductions)
+    _, idx, rs = checks.resample_args(vols, idx, reductions)
     B, H, W = idx.shape
     g = torch.randn(B, sum(v.shape[1] for v in vols), H, W, generator=torch.Generator().manual_seed(seed))
     g = g.to(vols[0].dtype).to(idx.device)
@@ -492,15 +492,15 @@ def test_module_is_the_function():
 def test_bad_inputs_kernel():
     idx = torch.rand(1, 8, 16)
     with pytest.raises(ValueError, match=r"volumes\[0\]: expected spatial size .* one integer r"):
-        _validate.resample_args([torch.randn(1, 1, 4, 4, 4)], idx)  # r = 2 in rows, 4 in columns
+        checks.resample_args([torch.randn(1, 1, 4, 4, 4)], idx)  # r = 2 in rows, 4 in columns
     with pytest.raises(ValueError, match=r"volumes\[0\]: expected spatial size .* one integer r"):
-        _validate.resample_args([torch.randn(1, 1, 4, 3, 5)], idx)  # 8/3: no integer r
+        checks.resample_args([torch.randn(1, 1, 4, 3, 5)], idx)  # 8/3: no integer r
     with pytest.raises(ValueError, match=r"volumes\[0\]: expected at least one depth"):
-        _validate.resample_args([torch.randn(1, 1, 0, 4, 8)], idx)
+        checks.resample_args([torch.randn(1, 1, 0, 4, 8)], idx)
     with pytest.raises(ValueError, match=r"volumes\[1\]: expected dtype torch.float32"):
-        _validate.resample_args([torch.randn(1, 1, 4, 4, 8), torch.randn(1, 1, 4, 4, 8).half()], idx)
+        checks.resample_args([torch.randn(1, 1, 4, 4, 8), torch.randn(1, 1, 4, 4, 8).half()], idx)
     with pytest.raises(TypeError, match=r"volumes\[0\]: expected a floating tensor"):
-        _validate.resample_args([torch.zeros(1, 1, 4, 4, 8, dtype=torch.int32)], idx)
+        checks.resample_args([torch.zeros(1, 1, 4, 4, 8, dtype=torch.int32)], idx)
 
 
 @requires_triton

@@ -1,4 +1,4 @@
-"""The tile chooser behind every Triton launch (kernels/_tuning.py), with a stand-in kernel and
+"""The tile chooser behind every Triton launch (kernels/tuning.py), with a stand-in kernel and
 stand-in timings: the real timings need a GPU, the choosing logic does not."""
 
 import pytest
@@ -8,7 +8,7 @@ pytest.importorskip("triton")
 import triton.testing  # noqa: E402
 from triton.runtime.errors import OutOfResources  # noqa: E402
 
-from fastsweep.kernels import _tuning  # noqa: E402
+from fastsweep.kernels import tuning  # noqa: E402
 
 
 class FakeKernel:
@@ -36,7 +36,7 @@ TIMES = {64: 0.30, 32: 0.10, 128: 0.05}
 @pytest.fixture
 def make(monkeypatch):
     """A factory of (Tuned, FakeKernel, timed tiles) with stand-in graph timings from TIMES."""
-    monkeypatch.setattr(_tuning, "INTERPRET", False)
+    monkeypatch.setattr(tuning, "INTERPRET", False)
     timed, kernels = [], []
 
     def fake_bench(fn, rep=20, return_mode="median"):
@@ -49,7 +49,7 @@ def make(monkeypatch):
 
     def factory(too_big=()):
         kernels.append(FakeKernel(too_big))
-        return _tuning.Tuned(kernels[-1], TILES, {"BLOCK_P": 16, "num_warps": 1}), kernels[-1], timed
+        return tuning.Tuned(kernels[-1], TILES, {"BLOCK_P": 16, "num_warps": 1}), kernels[-1], timed
 
     return factory
 
@@ -91,7 +91,7 @@ def test_no_timing_inside_a_graph_capture(make, monkeypatch):
 
 def test_interpreter_launches_its_fixed_tile(make, monkeypatch):
     t, k, _ = make()
-    monkeypatch.setattr(_tuning, "INTERPRET", True)
+    monkeypatch.setattr(tuning, "INTERPRET", True)
     t("k", grid, (7,), {"A": 1})
     assert k.launches == [((1000 // 16, 3), (7,), {"A": 1, "BLOCK_P": 16, "num_warps": 1})] and t.cache == {}
 
@@ -118,7 +118,7 @@ def test_forcing_launches_the_given_tile_anywhere(make, monkeypatch):
         t("k", grid, (), {"A": 1})
         assert k.launches[-1] == ((1000 // 64, 3), (), {"A": 1, **TILES[0]})
     assert timed == [] and t.cache == {}  # nothing timed or remembered while forced
-    monkeypatch.setattr(_tuning, "INTERPRET", True)
+    monkeypatch.setattr(tuning, "INTERPRET", True)
     with t.forcing({"BLOCK_P": 8, "num_warps": 1}):
         t("k", grid, (), {})
     assert k.launches[-1][2]["BLOCK_P"] == 8

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fastsweep import _backend, _validate
+from fastsweep import backend, checks
 from fastsweep.cameras import Rig
 from fastsweep.geometry import equirect_rays
 from fastsweep.ops import sweep as _sweep
@@ -42,11 +42,11 @@ class SphericalSweep(nn.Module):
                  out_dtype: torch.dtype | None = None):
         super().__init__()
         probe = torch.empty((1, len(rig) if isinstance(rig, Rig) else 0, 1, 1, 1))
-        rig, q, size, stride, phi = _validate.sweep_rig_args(probe, rig, inverse_depths, tuple(size), stride,
+        rig, q, size, stride, phi = checks.sweep_rig_args(probe, rig, inverse_depths, tuple(size), stride,
                                                              phi_max_deg)
         self.rig = rig
         self.size, self.stride, self.phi_max_deg = size, stride, phi
-        self.out_dtype = None if out_dtype is None else _validate.sweep_out_dtype(out_dtype, probe)
+        self.out_dtype = None if out_dtype is None else checks.sweep_out_dtype(out_dtype, probe)
         self.register_buffer("cameras", pack_rig(rig, stride))
         self.register_buffer("inverse_depths", q.clone())
         self.register_buffer("rays", equirect_rays(*size, phi, dtype=torch.float64), persistent=False)
@@ -69,8 +69,8 @@ class SphericalSweep(nn.Module):
         return self._grid[1]
 
     def forward(self, features) -> Tensor:
-        F = _validate.sweep_features(features)
-        if _backend.use_triton(F) or torch.compiler.is_compiling():
+        F = checks.sweep_features(features)
+        if backend.use_triton(F) or torch.compiler.is_compiling():
             return sweep_packed(F, self.cameras, self.inverse_depths, self.rays, self.out_dtype)
         return _sweep(F, self._reference_grid(), out_dtype=self.out_dtype)
 

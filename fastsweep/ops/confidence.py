@@ -15,14 +15,14 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from fastsweep import _backend, _validate
-from fastsweep.ops._eager import plain_eager
+from fastsweep import backend, checks
+from fastsweep.ops.eager import plain_eager
 from fastsweep.reference import confidence as _ref
 from fastsweep.types import SoftArgmaxOutput
 
 
 def _forward(V: Tensor, lambda_v: float):
-    if _backend.use_triton(V):
+    if backend.use_triton(V):
         from fastsweep.kernels import confidence as _k
 
         return _k.softargmax_confidence_forward(V, lambda_v)
@@ -30,7 +30,7 @@ def _forward(V: Tensor, lambda_v: float):
 
 
 def _backward(*args):
-    if _backend.use_triton(args[0]):
+    if backend.use_triton(args[0]):
         from fastsweep.kernels import confidence as _k
 
         return _k.softargmax_confidence_backward(*args)
@@ -50,7 +50,7 @@ def _op_cuda(V: Tensor, lambda_v: float):
 @_op.register_fake
 def _op_fake(V: Tensor, lambda_v: float):
     B, _, H, W = V.shape
-    return tuple(V.new_empty((B, H, W), dtype=_validate.acc_dtype(V)) for _ in range(6))
+    return tuple(V.new_empty((B, H, W), dtype=checks.acc_dtype(V)) for _ in range(6))
 
 
 @torch.library.custom_op("fastsweep::softargmax_confidence_backward", mutates_args=(), device_types="cpu")
@@ -163,7 +163,7 @@ def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
         >>> out.index.shape
         torch.Size([2, 160, 640])
     """
-    V = _validate.confidence_args(V)
+    V = checks.confidence_args(V)
     if plain_eager(V):
         return SoftArgmaxOutput(*_Eager.apply(V, float(lambda_v)))
     return SoftArgmaxOutput(*_op(V, float(lambda_v)))

@@ -2,7 +2,7 @@
 its own backward.
 
 CPU tensors run the reference, CUDA tensors the Triton kernels (``fastsweep.kernels.resample``),
-unless ``FASTSWEEP_BACKEND`` says otherwise (``fastsweep._backend``); float64 always runs the
+unless ``FASTSWEEP_BACKEND`` says otherwise (``fastsweep.backend``); float64 always runs the
 reference. Plain eager calls take a thin ``torch.autograd.Function`` over the same launchers
 (host time, as for the confidence op); tracing and compiling see the registered op.
 """
@@ -12,8 +12,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from fastsweep import _backend, _validate
-from fastsweep.ops._eager import plain_eager
+from fastsweep import backend, checks
+from fastsweep.ops.eager import plain_eager
 from fastsweep.reference.resample import resample_backward as _ref_backward, resample_forward as _ref_forward
 
 _DOUBLE_BACKWARD = ("fastsweep::resample: double backward (differentiating the gradient of resample) is not "
@@ -21,7 +21,7 @@ _DOUBLE_BACKWARD = ("fastsweep::resample: double backward (differentiating the g
 
 
 def _use_triton(volumes, index) -> bool:
-    return _backend.use_triton(index) and _backend.use_triton(volumes[0])
+    return backend.use_triton(index) and backend.use_triton(volumes[0])
 
 
 def _forward(volumes: list[Tensor], index: Tensor, reductions: list[int], wrap_x: bool) -> Tensor:
@@ -172,7 +172,7 @@ def resample(volumes, index: Tensor, wrap_x: bool = True, reductions=None) -> Te
         >>> fastsweep.resample(vols, index).shape
         torch.Size([1, 96, 160, 640])
     """
-    volumes, index, rs = _validate.resample_args(volumes, index, reductions)
+    volumes, index, rs = checks.resample_args(volumes, index, reductions)
     if plain_eager(index, volumes):
         return _Eager.apply(rs, bool(wrap_x), index, *volumes)
     return _op(volumes, index, rs, bool(wrap_x))

@@ -19,9 +19,9 @@ from collections import OrderedDict
 import torch
 from torch import Tensor
 
-from fastsweep import _backend, _validate
+from fastsweep import backend, checks
 from fastsweep.geometry import equirect_rays
-from fastsweep.ops._eager import plain_eager
+from fastsweep.ops.eager import plain_eager
 from fastsweep.reference.sweep import grid_from_packed, pack_rig
 from fastsweep.reference.sweep import sweep_backward as _ref_backward, sweep_forward as _ref_forward
 
@@ -55,7 +55,7 @@ def _kernels():
 
 
 def _forward(features: Tensor, geom: tuple, out_dtype: torch.dtype) -> Tensor:
-    if _backend.use_triton(features):
+    if backend.use_triton(features):
         k = _kernels()
         return k.sweep_forward(features, *geom, out_dtype) if len(geom) == 1 else \
             k.sweep_rig_forward(features, *geom, out_dtype)
@@ -64,7 +64,7 @@ def _forward(features: Tensor, geom: tuple, out_dtype: torch.dtype) -> Tensor:
 
 
 def _backward(grad: Tensor, geom: tuple, h: int, w: int, dtype: torch.dtype, channels_last: bool) -> Tensor:
-    if _backend.use_triton(grad) and dtype != torch.float64:
+    if backend.use_triton(grad) and dtype != torch.float64:
         k = _kernels()
         if len(geom) == 1:
             return k.sweep_backward(grad, *geom, h, w, dtype, channels_last)
@@ -274,9 +274,9 @@ def rig_tensors(rig, inverse_depths, size, stride: int = 1, phi_max_deg: float =
 def sweep_packed(features, cameras: Tensor, inverse_depths: Tensor, rays: Tensor, out_dtype=None) -> Tensor:
     """Mode (b) from the packed tensors (:func:`rig_tensors`; what
     :class:`fastsweep.nn.SphericalSweep` keeps as buffers)."""
-    F = _validate.sweep_features(features)
-    out_dtype = _validate.sweep_out_dtype(out_dtype, F)
-    _validate.sweep_packed_args(cameras, inverse_depths, rays, F.shape[1], F.device)
+    F = checks.sweep_features(features)
+    out_dtype = checks.sweep_out_dtype(out_dtype, F)
+    checks.sweep_packed_args(cameras, inverse_depths, rays, F.shape[1], F.device)
     if plain_eager(F, cameras, inverse_depths, rays):
         return _Eager.apply(F, out_dtype, cameras, inverse_depths, rays)
     return _rig_op(F, cameras, inverse_depths, rays, out_dtype)
@@ -313,14 +313,14 @@ def sweep(features, grid: Tensor | None = None, *, rig=None, inverse_depths=None
         >>> S.shape
         torch.Size([1, 128, 48, 80, 320])
     """
-    F = _validate.sweep_features(features)
-    out_dtype = _validate.sweep_out_dtype(out_dtype, F)
+    F = checks.sweep_features(features)
+    out_dtype = checks.sweep_out_dtype(out_dtype, F)
     if grid is None:
-        rig, q, size, stride, phi = _validate.sweep_rig_args(F, rig, inverse_depths, size, stride, phi_max_deg)
+        rig, q, size, stride, phi = checks.sweep_rig_args(F, rig, inverse_depths, size, stride, phi_max_deg)
         return sweep_packed(F, *rig_tensors(rig, q, size, stride, phi, F.device), out_dtype)
     if rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
-    F, grid = _validate.sweep_args(F, grid)
+    F, grid = checks.sweep_args(F, grid)
     if plain_eager(F, grid):
         return _Eager.apply(F, out_dtype, grid)
     return _op(F, grid, out_dtype)

@@ -1,5 +1,5 @@
-"""Argument checks and the accumulation-dtype rule shared by the public ops, the references and
-the camera models.
+"""Argument checks shared by the public ops, the references and the kernels' launchers (the
+accumulation-dtype rule lives in :mod:`fastsweep.dtypes`, below the camera models).
 
 Each check names the argument and the expected shape, and runs before any kernel launch.
 """
@@ -8,12 +8,7 @@ from __future__ import annotations
 
 import torch
 
-FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
-
-
-def acc_dtype(t: torch.Tensor) -> torch.dtype:
-    """The dtype computations on ``t`` run in: float64 for float64, else float32."""
-    return torch.float64 if t.dtype == torch.float64 else torch.float32
+from .dtypes import FLOAT_DTYPES, acc_dtype  # noqa: F401  (re-exported: the ops and references use them from here)
 
 
 def _shape(t) -> str:
