@@ -43,7 +43,9 @@ import fastsweep  # noqa: E402
 from fastsweep import data as fsdata  # noqa: E402
 from fastsweep import synthetic  # noqa: E402
 from fastsweep.checkpoint import load_model  # noqa: E402
-from fastsweep.train import TrainConfig, plot_curves, train, validate  # noqa: E402
+from fastsweep.evaluate import evaluate_classical, evaluate_network, format_table  # noqa: E402
+from fastsweep.pictures import plot_curves  # noqa: E402
+from fastsweep.train import TrainConfig, train  # noqa: E402
 
 T0 = time.time()
 
@@ -74,16 +76,7 @@ def environment(device) -> dict:
 
 
 def evaluate_all(nets: dict, batches: list, rig, size, D: int, device) -> tuple:
-    """Every network (and the classical sweep) on the same batches, through fastsweep.evaluate
-    when it is there (the project's one evaluation loop), else through train.validate."""
-    try:
-        from fastsweep.evaluate import evaluate_classical, evaluate_network, format_table
-    except ImportError as e:
-        log(f"fastsweep.evaluate not available ({e}): the trainer's validation measures only")
-        res = {name: {"measures": validate(net, batches, D), "num_frames": sum(len(b["names"]) for b in batches)}
-               for name, net in nets.items()}
-        text = "\n".join(f"{n}: " + ", ".join(f"{k}={v:.3f}" for k, v in r["measures"].items()) for n, r in res.items())
-        return res, text
+    """Every network (and the classical sweep) on the same batches, through fastsweep.evaluate."""
     res = {}
     for name, net in nets.items():
         t = time.time()

@@ -7,46 +7,49 @@ swept-volume resampling at the predicted index). ``fastsweep.reference`` holds t
 twins. See SPEC §5 for the API contract.
 """
 
+import importlib.abc as _abc
 import importlib.util as _ilu
 import os as _os
 import sys as _sys
 
 
-def _map_source_checkout() -> None:
-    # kernels/ and reference/ install as fastsweep.kernels / fastsweep.reference (setuptools
-    # package-dir). Run from a source checkout without an install (the GPU machine, scripts in
-    # bench/), they sit beside this package: map them the same way.
+class _SourceCheckout(_abc.MetaPathFinder):
+    """kernels/ and reference/ install as fastsweep.kernels / fastsweep.reference (setuptools
+    package-dir). Run from a source checkout without an install (the GPU machine, scripts in
+    bench/), they sit beside this package: this finder, last on ``sys.meta_path``, maps them the
+    same way when no installed copy answers first (nothing is imported until asked for)."""
+
     root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
-    for name in ("reference", "kernels"):
-        full = f"{__name__}.{name}"
-        if full in _sys.modules or _ilu.find_spec(full) is not None:
-            continue
-        init = _os.path.join(root, name, "__init__.py")
-        if _os.path.exists(init):
-            spec = _ilu.spec_from_file_location(full, init, submodule_search_locations=[_os.path.dirname(init)])
-            module = _ilu.module_from_spec(spec)
-            _sys.modules[full] = module
-            spec.loader.exec_module(module)
+
+    def find_spec(self, name, path=None, target=None):
+        head, _, tail = name.partition(".")
+        if head != __name__ or tail not in ("kernels", "reference"):
+            return None
+        init = _os.path.join(self.root, tail, "__init__.py")
+        if not _os.path.exists(init):
+            return None
+        return _ilu.spec_from_file_location(name, init, submodule_search_locations=[_os.path.dirname(init)])
 
 
-_map_source_checkout()
+if not any(isinstance(f, _SourceCheckout) for f in _sys.meta_path):
+    _sys.meta_path.append(_SourceCheckout())
 
-from . import losses, metrics, reference  # noqa: E402
-from .cameras import CameraModel, KannalaBrandtModel, OCamModel, Rig, load_omnimvs_images, rodrigues
-from .geometry import (
-    depth_to_index,
-    equirect_rays,
-    index_to_depth,
-    index_to_inverse_depth,
-    index_to_points,
-    inverse_depth_to_index,
-    inverse_depths,
-    normals_from_index,
-    normals_from_index_plane_fit,
-    sweep_grid,
-)
-from .ops import resample, softargmax_confidence, sweep
-from .types import SoftArgmaxOutput
+# The public names load on first use (PEP 562): ``import fastsweep`` costs no torch import, so the
+# command line answers ``--help`` at once. Any use of an op (``fs.sweep``, ``import fastsweep.ops``)
+# registers the ``torch.ops.fastsweep`` ops.
+_LAZY = {
+    "CameraModel": "cameras", "KannalaBrandtModel": "cameras", "OCamModel": "cameras", "Rig": "cameras",
+    "load_omnimvs_images": "cameras", "rodrigues": "cameras",
+    "depth_to_index": "geometry", "equirect_rays": "geometry", "index_to_depth": "geometry",
+    "index_to_inverse_depth": "geometry", "index_to_points": "geometry", "inverse_depth_to_index": "geometry",
+    "inverse_depths": "geometry", "normals_from_index": "geometry", "normals_from_index_plane_fit": "geometry",
+    "sweep_grid": "geometry",
+    "resample": "ops", "softargmax_confidence": "ops", "sweep": "ops",
+    "SoftArgmaxOutput": "types",
+}
+_SUBMODULES = ("losses", "metrics", "reference", "kernels", "ops", "nn", "cameras", "geometry", "types",
+               "synthetic", "data", "evaluate", "inference", "classical", "pictures", "export", "checkpoint",
+               "models", "train", "testing", "commands", "cli", "checks", "dtypes", "backend")
 
 __version__ = "0.1.0"
 
@@ -58,3 +61,20 @@ __all__ = [
     "sweep", "softargmax_confidence", "resample", "SoftArgmaxOutput",
     "reference", "losses", "metrics",
 ]
+
+
+def __getattr__(name: str):
+    import importlib
+
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    elif name in _SUBMODULES:
+        value = importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module 'fastsweep' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY) | set(_SUBMODULES))

@@ -113,14 +113,22 @@ class CameraModel:
         """Pixels whose ray lies inside ``max_fov``: ``(ceil(h/s), ceil(w/s))`` bool.
 
         Replaces the ``invalid_mask`` PNGs that OmniMVS configs name (derived from the model).
-        Feature pixel j sits on image pixel ``s·j`` (SPEC §1, stride convention).
+        Feature pixel j sits on image pixel ``s·j`` (SPEC §1, stride convention). Both shipped
+        models answer in closed form (:meth:`_inside_fov`): a full-resolution mask of the real
+        rigs costs milliseconds, where unprojecting every pixel (the fallback for other models)
+        costs its Newton solves — seconds to minutes on a loaded CPU.
         """
+        if int(stride) < 1:
+            raise ValueError(f"stride: expected a positive integer, got {stride}")
         h, w = self.image_size
-        v = torch.arange(0, h, stride, dtype=torch.float64, device=device)
-        u = torch.arange(0, w, stride, dtype=torch.float64, device=device)
+        v = torch.arange(0, h, int(stride), dtype=torch.float64, device=device)
+        u = torch.arange(0, w, int(stride), dtype=torch.float64, device=device)
         vv, uu = torch.meshgrid(v, u, indexing="ij")
-        rays = self.unproject(torch.stack([uu, vv], -1))
-        return torch.isfinite(rays).all(-1)
+        return self._inside_fov(uu, vv)
+
+    def _inside_fov(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """``u, v`` float64 pixel coordinates (same shape) -> bool: the ray is inside ``max_fov``."""
+        return torch.isfinite(self.unproject(torch.stack([u, v], -1))).all(-1)
 
 
 @dataclass(eq=False)
@@ -200,6 +208,13 @@ class OCamModel(CameraModel):
         x = (dr - d * dc) / det
         y = (c * dc - e * dr) / det
         return x, y
+
+    def _inside_fov(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        # ρ(θ) grows monotonically on the valid range, so a pixel is inside max_fov exactly when
+        # its radius (affine undone) is at most ρ(θ_max): the test unproject() makes after its
+        # Newton solve, without the solve (tested equal on both real rigs)
+        x, y = self._undo_affine(torch.stack([u, v], -1))
+        return torch.sqrt(x * x + y * y) <= self._rho_max
 
     def unproject(self, uv: torch.Tensor, method: str = "exact") -> torch.Tensor:
         """Pixels ``(..., 2)`` -> unit camera-frame rays ``(..., 3)``, NaN outside the FoV.
@@ -343,6 +358,13 @@ class KannalaBrandtModel(CameraModel):
         uv = torch.where(invalid[..., None], torch.full_like(uv, float("nan")), uv)
         return uv.to(out_dtype)
 
+    def _inside_fov(self, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        # θ_d(θ) increases on the valid range: inside max_fov iff the distorted radius is at most
+        # θ_d(θ_max), the test unproject() makes after its solve
+        yd = (v - self.cy) / self.fy
+        xd = (u - self.cx) / self.fx - self.alpha * yd
+        return torch.sqrt(xd * xd + yd * yd) <= self._thetad_max
+
     def unproject(self, uv: torch.Tensor) -> torch.Tensor:
         """Pixels ``(..., 2)`` -> unit rays ``(..., 3)``, NaN outside ``max_fov``."""
         uv = _check_points("uv", uv, 2)
@@ -456,13 +478,45 @@ class Rig:
         R, t = self._pose(k, p_cam)
         return (p_cam.to(R.dtype) @ R.T + t).to(p_cam.dtype)
 
-    def valid_masks(self, stride: int = 1) -> torch.Tensor:
+    def valid_masks(self, stride: int = 1, device=None) -> torch.Tensor:
         """``(K, ceil(h/s), ceil(w/s))`` bool: pixels inside each camera's FoV (same image size)."""
-        masks = [cam.valid_mask(stride) for cam in self.cameras]
+        masks = [cam.valid_mask(stride, device=device) for cam in self.cameras]
         shapes = {tuple(m.shape) for m in masks}
         if len(shapes) != 1:
             raise ValueError(f"cameras: valid_masks needs one image size for all cameras, got {shapes}")
         return torch.stack(masks)
+
+    def scaled(self, scale: float) -> "Rig":
+        """The same lenses and poses with images resized by ``scale`` (to train or run small).
+
+        A full-resolution pixel ``u`` lands on ``(u + 0.5)·s − 0.5`` (pixel centres, as
+        ``cv2.resize`` maps them); OCam: centre likewise, ρ polynomial ``inv_poly·s``, direct
+        polynomial ``p_i·s^(1−i)``; Kannala–Brandt: ``fx, fy·s``, centre likewise. Image sizes
+        round to the nearest pixel. ``scale == 1`` returns the rig itself.
+        """
+        s = float(scale)
+        if not (math.isfinite(s) and s > 0):
+            raise ValueError(f"scale: expected a positive finite factor, got {scale}")
+        if s == 1.0:
+            return self
+        cams = []
+        for cam in self.cameras:
+            h, w = cam.image_size
+            size = (int(round(h * s)), int(round(w * s)))
+            if min(size) < 1:
+                raise ValueError(f"scale: {scale} shrinks the {h}x{w} images to nothing")
+            if isinstance(cam, OCamModel):
+                poly = [p * s ** (1 - i) for i, p in enumerate(cam.poly.tolist())]
+                cams.append(OCamModel(inv_poly=[a * s for a in cam.inv_poly.tolist()], poly=poly,
+                                      center=[(c + 0.5) * s - 0.5 for c in cam.center], affine=list(cam.affine),
+                                      image_size=size, max_fov=cam.max_fov))
+            elif isinstance(cam, KannalaBrandtModel):
+                cams.append(KannalaBrandtModel(fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5,
+                                               cy=(cam.cy + 0.5) * s - 0.5, k=list(cam.k), alpha=cam.alpha,
+                                               image_size=size, max_fov=cam.max_fov))
+            else:
+                raise TypeError(f"rig: cannot scale a {type(cam).__name__} camera")
+        return Rig(cams, self.poses.clone(), min_depth=self.min_depth)
 
     # ---- loaders -------------------------------------------------------------------------
     @classmethod

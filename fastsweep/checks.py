@@ -118,7 +118,7 @@ def sweep_rig_args(features: torch.Tensor, rig, inverse_depths, size, stride, ph
 def sweep_packed_args(cameras, inverse_depths, rays, K: int, device) -> None:
     """Mode (b)'s packed inputs: cameras ``(K, P)``, inverse depths ``(D,)``, rays ``(H, W, 3)``,
     all float64 on the features' device (``fastsweep.reference.sweep.pack_rig``, ``fs.equirect_rays``)."""
-    from fastsweep.reference.sweep import COEF
+    from fastsweep.packed_rig import COEF
 
     for name, t in (("cameras", cameras), ("inverse_depths", inverse_depths), ("rays", rays)):
         if not isinstance(t, torch.Tensor):

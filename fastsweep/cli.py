@@ -1,8 +1,8 @@
 """The ``fastsweep`` command line (also ``python -m fastsweep``): one entry point, four commands.
 
-Each command's options live with its module (``fastsweep <command> --help``); this file only
-dispatches, importing the command's module when it runs, so ``fastsweep demo`` never imports
-the training code.
+Each command's options live with its module in :mod:`fastsweep.commands` (``fastsweep <command>
+--help``); this file only dispatches, importing the command's module when it runs, so ``fastsweep
+demo`` never imports the training code and ``fastsweep --help`` imports no torch.
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ import sys
 
 # command -> (module, one-line help)
 COMMANDS = {
-    "demo": ("fastsweep.demo", "classical omnidirectional plane sweep (or a trained network with --model) on "
+    "demo": ("fastsweep.commands.demo", "classical omnidirectional plane sweep (or a trained network with --model) on "
                                "the embedded synthetic scene or an OmniMVS capture (--data)"),
-    "train": ("fastsweep.train", "train OmniMVSNet with the paper's recipe on synthetic scenes or an "
+    "train": ("fastsweep.commands.train", "train OmniMVSNet with the paper's recipe on synthetic scenes or an "
                                  "OmniMVS-format dataset"),
-    "eval": ("fastsweep.evaluate", "the paper's measures of a checkpoint on a test set, beside the classical sweep"),
-    "predict": ("fastsweep.predict", "inverse depth, confidence, normals and a point cloud for every frame of a "
+    "eval": ("fastsweep.commands.eval", "the paper's measures of a checkpoint on a test set, beside the classical sweep"),
+    "predict": ("fastsweep.commands.predict", "inverse depth, confidence, normals and a point cloud for every frame of a "
                                      "capture"),
 }
 

@@ -1,5 +1,5 @@
-"""``fastsweep eval``: the paper's measures of a trained network on a test set, beside the
-classical sweep of the demo on the same frames.
+"""The evaluation loop: the paper's measures of any predictor on batches with ground truth
+(what ``fastsweep eval``, ``train``'s validation and a user's own loop share).
 
 Measures (SPEC §3, paper §IV), per frame over its valid pixels, then averaged over frames as
 both of the paper's tables are:
@@ -20,40 +20,31 @@ both of the paper's tables are:
 
 One loop, :func:`evaluate`, serves every method: it takes a ``predict_fn(batch)`` returning
 ``(B, H, W)`` maps ``index``, ``confidence``, ``entropy``, ``prob_at_index`` (and ``normals``
-``(B, 3, H, W)`` or None). :func:`evaluate_network` and :func:`evaluate_classical` wrap it.
+``(B, 3, H, W)`` or None). :func:`evaluate_network` and :func:`evaluate_classical` wrap it with
+the predictors of :mod:`fastsweep.inference` and :mod:`fastsweep.classical`.
 """
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import sys
 import time
-from typing import Callable, Iterable, NamedTuple, Optional
+from typing import Callable, Iterable, Optional
 
 import torch
 
 from . import metrics
+from .checkpoint import unwrap
+from .classical import classical_predictor
 from .geometry import normals_from_index_plane_fit
+from .inference import network_predictor
+from .types import Prediction
 
-__all__ = ["Prediction", "frame_measures", "evaluate", "evaluate_network", "evaluate_classical",
-           "classical_predictor", "network_predictor", "format_table", "main", "INDEX_KEYS", "AUC_KEYS",
-           "NORMAL_KEYS"]
+__all__ = ["Prediction", "frame_measures", "evaluate", "evaluate_network", "evaluate_classical", "format_table",
+           "json_safe", "INDEX_KEYS", "AUC_KEYS", "NORMAL_KEYS"]
 
 INDEX_KEYS = ("mae", "rms", "over1", "over3", "over5")
 AUC_KEYS = ("auc_gamma_1e-6", "auc_gamma_1e-3", "auc_c", "auc_p", "auc_h", "opt_auc", "auc_random", "outlier_ratio")
 NORMAL_KEYS = ("mean", "median", "rmse", "under11.25", "under22.5", "under30", "coverage")
-
-
-class Prediction(NamedTuple):
-    """What a ``predict_fn`` returns: ``(B, H, W)`` maps and optional ``(B, 3, H, W)`` normals."""
-
-    index: torch.Tensor
-    confidence: torch.Tensor
-    entropy: torch.Tensor
-    prob_at_index: torch.Tensor
-    normals: Optional[torch.Tensor] = None
 
 
 def frame_measures(index, confidence, entropy, prob_at_index, gt_index, valid, num_indices: int, *,
@@ -167,34 +158,6 @@ def evaluate(predict_fn: Callable[[dict], Prediction], batches: Iterable[dict], 
 # ---- the two methods ------------------------------------------------------------------------------
 
 
-def _autocast(device: torch.device, amp: str):
-    if amp not in ("none", "bf16", "fp16"):
-        raise ValueError(f"amp: expected 'none', 'bf16' or 'fp16', got {amp!r}")
-    dtype = torch.bfloat16 if amp == "bf16" else torch.float16
-    return torch.autocast(device.type, dtype=dtype, enabled=amp != "none")
-
-
-def network_predictor(net, normals: Optional[bool] = None, amp: str = "none") -> Callable[[dict], Prediction]:
-    """``batch -> Prediction`` of an ``OmniMVSNet`` (in eval mode, without gradients, on the
-    network's device). ``normals``: None runs the head when the network has one."""
-    from .checkpoint import unwrap
-
-    model = unwrap(net)
-    want = bool(getattr(model, "normals", False)) if normals is None else bool(normals)
-    device = next(model.parameters()).device
-
-    @torch.no_grad()
-    def predict(batch: dict) -> Prediction:
-        images = batch["images"].to(device)
-        masks = batch.get("masks")
-        with _autocast(device, amp):
-            out = model(images, None if masks is None else masks.to(device), normals=want)
-        return Prediction(out.index.float(), out.confidence.float(), out.entropy.float(),
-                          out.prob_at_index.float(), None if out.normals is None else out.normals.float())
-
-    return predict
-
-
 def evaluate_network(net, batches: Iterable[dict], *, amp: str = "none", normals: Optional[bool] = None,
                      plane_fit: bool = True, tau: float = 1.0, progress=None) -> dict:
     """:func:`evaluate` of an ``OmniMVSNet`` (or its DDP / compiled wrapper) on ``batches``.
@@ -204,8 +167,6 @@ def evaluate_network(net, batches: Iterable[dict], *, amp: str = "none", normals
     ``phi_max_deg`` come from the network. ``plane_fit=False`` skips the plane-fit normals
     (their eigen-solves cost more than the rest of the measures).
     """
-    from .checkpoint import unwrap
-
     model = unwrap(net)
     was_training = model.training
     model.eval()
@@ -217,42 +178,11 @@ def evaluate_network(net, batches: Iterable[dict], *, amp: str = "none", normals
         model.train(was_training)
 
 
-def classical_predictor(rig, size, num_indices: int, min_depth: Optional[float] = None, phi_max_deg: float = 45.0,
-                        stride: Optional[int] = None, device=None) -> Callable[[dict], Prediction]:
-    """``batch -> Prediction`` of the demo's classical sweep (:func:`fastsweep.demo.run_pipeline`),
-    one frame at a time. ``stride`` defaults to :func:`fastsweep.demo.classical_stride` of the
-    image height; ``device`` to the batch's."""
-    from . import demo
-    from .data import fov_mask
-
-    H, W = int(size[0]), int(size[1])
-    md = rig.min_depth if min_depth is None else min_depth
-
-    @torch.no_grad()
-    def predict(batch: dict) -> Prediction:
-        images = batch["images"]
-        dev = torch.device(device) if device is not None else images.device
-        B, K, _, h, w = images.shape
-        s = demo.classical_stride(h) if stride is None else int(stride)
-        masks = batch.get("masks")
-        if masks is None:
-            masks = ~torch.stack([fov_mask(c, device=images.device) for c in rig.cameras])[None].expand(B, -1, -1, -1)
-        outs = []
-        for b in range(B):
-            res = demo.run_pipeline(rig, images[b].permute(0, 2, 3, 1).to(dev), ~masks[b].to(dev), H, W, num_indices,
-                                    stride=s, device=dev, quiet=True, min_depth=md, phi_max_deg=phi_max_deg)
-            outs.append(res["out"])
-        cat = lambda name: torch.cat([getattr(o, name) for o in outs]).float()  # noqa: E731
-        return Prediction(cat("index"), cat("confidence"), cat("entropy"), cat("prob_at_index"), None)
-
-    return predict
-
-
 def evaluate_classical(rig, batches: Iterable[dict], size, num_indices: int, *, min_depth: Optional[float] = None,
                        phi_max_deg: float = 45.0, stride: Optional[int] = None, device=None, plane_fit: bool = True,
                        tau: float = 1.0, progress=None) -> dict:
-    """:func:`evaluate` of the demo's classical sweep on ``batches`` (same output as
-    :func:`evaluate_network`)."""
+    """:func:`evaluate` of the classical sweep (:func:`fastsweep.classical.classical_predictor`)
+    on ``batches`` (same output as :func:`evaluate_network`)."""
     md = rig.min_depth if min_depth is None else min_depth
     return evaluate(classical_predictor(rig, size, num_indices, md, phi_max_deg, stride, device), batches,
                     num_indices, min_depth=md if plane_fit else None, phi_max_deg=phi_max_deg, tau=tau,
@@ -304,150 +234,15 @@ def format_table(results: dict) -> str:
     return "\n".join(lines)
 
 
-# ---- the command ----------------------------------------------------------------------------------
+# ---- JSON ----------------------------------------------------------------------------------------
 
 
-def _json_safe(value):
+def json_safe(value):
     """NaN and infinities as JSON null (strict JSON has no NaN)."""
     if isinstance(value, float):
         return value if math.isfinite(value) else None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     return value
-
-
-def _default_device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
-
-
-def build_parser():
-    import argparse
-
-    ap = argparse.ArgumentParser(
-        prog="fastsweep eval",
-        description="The paper's measures of a trained network on a test set (MAE, RMS, >1/3/5 %; the AUC of "
-                    "gamma, c_hat, p_hat, h_hat with OptAUC; normal angle errors), beside the classical sweep of "
-                    "the demo on the same frames. Prints the tables and writes them as JSON.")
-    ap.add_argument("checkpoint", nargs="?", default="omnimvs_c4_synthetic", metavar="CKPT",
-                    help="a checkpoint of fastsweep train (model.pt / checkpoint.pt) or the name of a shipped "
-                         "model (default: omnimvs_c4_synthetic)")
-    src = ap.add_mutually_exclusive_group()
-    src.add_argument("--data", metavar="DIR", help="an OmniMVS-format dataset with ground truth")
-    src.add_argument("--synthetic", type=int, metavar="N", default=None,
-                     help="N held-out synthetic scenes rendered for the checkpoint's rig (the scenes training "
-                          "validates on; default 8 when --data is not given)")
-    ap.add_argument("--split", default=None,
-                    help="split of --data: test, train, all, or a list file (default: test when the dataset has "
-                         "one, else all frames)")
-    ap.add_argument("--frames", type=int, default=None, metavar="N", help="evaluate only the first N frames")
-    ap.add_argument("--batch-size", type=int, default=1)
-    ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
-    ap.add_argument("--ops", choices=("fused", "reference"), default=None, help="override the checkpoint's op choice")
-    ap.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast the network")
-    ap.add_argument("--min-depth", type=float, default=None,
-                    help="--data: the sweep's nearest depth (default: the dataset's omnimvs_sweep_min_depth)")
-    ap.add_argument("--image-scale", type=float, default=None,
-                    help="--data: resize the dataset's images by this factor (default: to the checkpoint rig's "
-                         "image height)")
-    ap.add_argument("--no-classical", action="store_true", help="skip the classical sweep")
-    ap.add_argument("--classical-stride", type=int, default=None, help="feature stride of the classical sweep")
-    ap.add_argument("--no-plane-fit", action="store_true", help="skip the plane-fit normals")
-    ap.add_argument("--out", metavar="FILE.json", default=None, help="write the results here as JSON")
-    ap.add_argument("--quiet", action="store_true")
-    return ap
-
-
-def _data_batches(args, net, device):
-    """The network bound to the dataset's rig and its batches (lazily loaded)."""
-    from . import data as fsdata
-    from .predict import bind_network, capture_scale, resize_frame
-
-    def dataset(split):
-        return fsdata.OmniMVSDataset(args.data, size=net.size, num_indices=net.num_indices, split=split,
-                                     min_depth=args.min_depth, require_gt=True, phi_max_deg=net.phi_max_deg)
-
-    if args.split is None:
-        try:
-            ds, what = dataset("test"), "test split"
-        except FileNotFoundError as e:
-            if "split=" not in str(e):
-                raise  # a missing image or ground truth, not a missing split list
-            ds, what = dataset(None), "all frames: no test split"
-    else:
-        split = None if args.split in ("all", "none", "None") else args.split
-        ds, what = dataset(split), f"split {args.split}"
-    scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, ds.rig)
-    rig = fsdata.scale_rig(ds.rig, scale)
-    bound = bind_network(net, rig, min_depth=ds.min_depth)
-    n = len(ds) if args.frames is None else min(args.frames, len(ds))
-
-    def batches():
-        for s in range(0, n, args.batch_size):
-            items = [resize_frame(ds[i], rig, scale) for i in range(s, min(s + args.batch_size, n))]
-            yield fsdata.collate(items)
-
-    return bound, rig, batches, n, f"{ds.root} ({what}, {n} frames, images x{scale:.3g})"
-
-
-def _synthetic_batches(args, net, device):
-    from . import data as fsdata
-
-    n = args.synthetic if args.synthetic is not None else 8
-    seeds = fsdata.validation_seeds(n)
-
-    def batches():
-        for s in range(0, n, args.batch_size):
-            yield fsdata.synthetic_batch(net.rig, seeds[s:s + args.batch_size], net.size, net.num_indices,
-                                         device=device, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg)
-
-    return net, net.rig, batches, n, f"{n} held-out synthetic scenes (fastsweep.data.validation_seeds)"
-
-
-def main(argv=None) -> int:
-    from .checkpoint import load_model
-    from .models import resolve_checkpoint
-
-    args = build_parser().parse_args(argv)
-    device = torch.device(args.device or _default_device())
-    path = resolve_checkpoint(args.checkpoint)
-    net, ckpt = load_model(path, map_location=device, ops=args.ops)
-    if args.data is not None:
-        net, rig, batches, n, source = _data_batches(args, net, device)
-    else:
-        net, rig, batches, n, source = _synthetic_batches(args, net, device)
-    net = net.to(device).eval()
-    C = net.base_channels
-    label = f"network C={C}" + (" +normals" if net.normals else "")
-
-    def bar(what):
-        def step(done):
-            if not args.quiet:
-                sys.stderr.write(f"\r{what}: {done}/{n} frames")
-                sys.stderr.flush()
-                if done >= n:
-                    sys.stderr.write("\n")
-        return step
-
-    results = {label: evaluate_network(net, batches(), amp=args.amp, plane_fit=not args.no_plane_fit,
-                                       progress=bar(label))}
-    if not args.no_classical:
-        results["classical sweep"] = evaluate_classical(
-            rig, batches(), net.size, net.num_indices, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg,
-            stride=args.classical_stride, device=device, plane_fit=not args.no_plane_fit,
-            progress=bar("classical sweep"))
-    H, W = net.size
-    print(f"fastsweep eval: {path} (step {ckpt.get('step')}) on {source}; output {W}x{H}, D={net.num_indices}, "
-          f"device {device}\n")
-    print(format_table(results))
-    if args.out:
-        report = {"checkpoint": os.path.abspath(path), "step": ckpt.get("step"), "model": dict(net.config),
-                  "source": source, "device": str(device), "size": [H, W], "num_indices": net.num_indices,
-                  "min_depth": net.min_depth, "tau": 1.0, "results": results}
-        folder = os.path.dirname(os.path.abspath(args.out))
-        os.makedirs(folder, exist_ok=True)
-        with open(args.out, "w") as fh:
-            json.dump(_json_safe(report), fh, indent=1, allow_nan=False)
-        print(f"\nwrote {args.out}")
-    return 0

@@ -1,8 +1,8 @@
-"""Result types shared by the public ops and their references."""
+"""Result types shared by the public ops, their references and the predictors of the commands."""
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import torch
 
@@ -24,3 +24,15 @@ class SoftArgmaxOutput(NamedTuple):
     entropy: torch.Tensor
     prob_at_index: torch.Tensor
     logsumexp: torch.Tensor
+
+
+class Prediction(NamedTuple):
+    """What a predictor (``batch -> Prediction``, the input of :func:`fastsweep.evaluate.evaluate`)
+    returns: ``index``, ``confidence``, ``entropy``, ``prob_at_index`` ``(B, H, W)`` float32 and
+    ``normals`` ``(B, 3, H, W)`` float32 unit vectors in the rig frame, or None."""
+
+    index: torch.Tensor
+    confidence: torch.Tensor
+    entropy: torch.Tensor
+    prob_at_index: torch.Tensor
+    normals: Optional[torch.Tensor] = None

@@ -116,14 +116,9 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
 
 
 # ---- mode (b): the rig as one float64 row per camera -------------------------------------------
-# Columns (the kernels read the same ones; fastsweep.kernels.sweep imports these names):
-MODEL, RVEC, T, R, MAX_FOV, THETA_MAX, STRIDE, IMAGE_SIZE, INTRINSICS, NCOEF, COEF = (
-    0, 1, 4, 7, 16, 17, 18, 19, 21, 26, 27)
-OCAM, KANNALA_BRANDT = 0, 1
-# INTRINSICS, five values: OCam (c, d, e, row_c, col_c); Kannala–Brandt (fx, fy, cx, cy, alpha).
-# COEF: the projection polynomial ascending, zero-padded to the rig's longest: OCam's inv_poly
-# a_0..a_n (ρ(θ)); Kannala–Brandt's θ_d(θ) = [0, 1, 0, k1, 0, k2, 0, k3, 0, k4]. Horner over
-# zero-padded leading coefficients gives bit-for-bit the unpadded value.
+# the columns (fastsweep.packed_rig; the kernels read the same ones)
+from fastsweep.packed_rig import (  # noqa: E402,F401
+    COEF, IMAGE_SIZE, INTRINSICS, KANNALA_BRANDT, MAX_FOV, MODEL, NCOEF, OCAM, RVEC, STRIDE, THETA_MAX, R, T)
 
 
 def pack_rig(rig, stride: int = 1) -> torch.Tensor:

@@ -142,13 +142,17 @@ def test_scene_batch_refuses_mixed_layouts_and_matches_cast():
         torch.testing.assert_close(n[which == k], r_n, rtol=0, atol=1e-12)
 
 
-def test_fov_mask_equals_valid_mask():
+def test_valid_mask_closed_form_equals_unprojection():
     rigs = [kannala_brandt_rig()] + [fs.Rig.from_omnimvs_config(sample_config(n))
                                      for n in ("sunny_single", "itbt_sample")]
     for rig in rigs:
         for cam in rig.cameras:
-            fast = fs.data.fov_mask(cam, stride=7)
-            assert torch.equal(fast, cam.valid_mask(7))
+            fast = cam.valid_mask(stride=7)
+            h, w = cam.image_size
+            vv, uu = torch.meshgrid(torch.arange(0, h, 7, dtype=torch.float64),
+                                    torch.arange(0, w, 7, dtype=torch.float64), indexing="ij")
+            # the definition: pixels whose exact unprojection is a ray inside max_fov
+            assert torch.equal(fast, torch.isfinite(cam.unproject(torch.stack([uu, vv], -1))).all(-1))
             assert 0.2 < float(fast.float().mean()) < 1.0
 
 
@@ -354,14 +358,14 @@ def test_seeds_disjoint_and_rank_split():
 
 def test_scale_rig_matches_the_default_rig_at_that_scale():
     big, small = synthetic.default_rig(1.0), synthetic.default_rig(0.5)
-    scaled = fs.data.scale_rig(big, 0.5)
+    scaled = big.scaled(0.5)
     pts = torch.randn(200, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
     for a, b in zip(scaled.cameras, small.cameras):
         assert a.image_size == b.image_size
         torch.testing.assert_close(a.project(pts), b.project(pts), rtol=0, atol=1e-9, equal_nan=True)
-    kb = fs.data.scale_rig(kannala_brandt_rig(), 0.25)
+    kb = kannala_brandt_rig().scaled(0.25)
     cam, ref = kb.cameras[0], kannala_brandt_rig().cameras[0]
     uv, uv_ref = cam.project(pts), ref.project(pts)
     # pixel centres: u_small = (u + 0.5)·s − 0.5
     torch.testing.assert_close(uv, (uv_ref + 0.5) * 0.25 - 0.5, rtol=0, atol=1e-9, equal_nan=True)
-    assert fs.data.scale_rig(big, 1.0) is big
+    assert big.scaled(1.0) is big

@@ -178,10 +178,11 @@ def test_eval_cli_on_an_omnimvs_fixture(checkpoints, tmp_path, capsys):
     assert "all frames" in report["source"] and list(report["results"]) == ["network C=2"]
     assert [f["name"] for f in report["results"]["network C=2"]["frames"]] == ["set/00001", "set/00002"]
     capsys.readouterr()
-    # no ground truth: a clear error naming the file
+    # no ground truth: a clear one-line error naming the file, exit status 2, no traceback
     (root / "omnidepth_gt_32" / "00002.tiff").rename(root / "moved.tiff")
-    with pytest.raises(FileNotFoundError, match="00002"):
-        main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--quiet"])
+    assert main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "00002.tiff" in err[0] and "ground truth" in err[0], err
 
 
 def test_format_table_layout():

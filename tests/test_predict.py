@@ -15,7 +15,9 @@ from fastsweep import models, synthetic
 from fastsweep.checkpoint import load_model, save_checkpoint
 from fastsweep.cli import main
 from fastsweep.nn import OmniMVSNet
-from fastsweep.predict import bind_network, parse_frames, resize_frame, write_ply
+from fastsweep.commands.predict import parse_frames
+from fastsweep.export import write_ply
+from fastsweep.inference import bind_network, resize_frame
 
 TINY = dict(base_channels=2, num_indices=8, size=(8, 32))
 PLY_BINARY = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
@@ -95,7 +97,7 @@ def test_predict_real_capture(checkpoints, tmp_path, capsys):
     assert "3 frames" in capsys.readouterr().out
 
 
-def test_predict_tiff_ascii_plane_fit_and_frame_selection(checkpoints, tmp_path):
+def test_predict_tiff_ascii_plane_fit_and_frame_selection(checkpoints, tmp_path, capsys):
     cfg = sample_config("sunny_single")
     out = tmp_path / "pred"
     assert main(["predict", checkpoints[False], "--data", str(cfg.parent), "--out", str(out), "--device", "cpu",
@@ -116,9 +118,11 @@ def test_predict_tiff_ascii_plane_fit_and_frame_selection(checkpoints, tmp_path)
     fit = normals_from_index_plane_fit((q / listing["q_max"] * (D - 1))[None], D, listing["min_depth"])[0]
     got = torch.from_numpy(cv2.imread(str(out / "00001" / "normals.tiff"), cv2.IMREAD_UNCHANGED))
     assert torch.allclose(got, fit.permute(1, 2, 0), atol=1e-4, equal_nan=True)
-    with pytest.raises(SystemExit, match="not in the capture"):
-        main(["predict", checkpoints[False], "--data", str(cfg.parent), "--out", str(out), "--frames", "2",
-              "--device", "cpu", "--quiet"])
+    capsys.readouterr()
+    assert main(["predict", checkpoints[False], "--data", str(cfg.parent), "--out", str(out), "--frames", "2",
+                 "--device", "cpu", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not in the capture" in err[0], err
 
 
 def test_parse_frames_and_ply_writer(tmp_path):
@@ -141,7 +145,7 @@ def test_parse_frames_and_ply_writer(tmp_path):
 def test_bind_network_keeps_weights_and_rebuilds_geometry(checkpoints):
     net, _ = load_model(checkpoints[True])
     assert bind_network(net, net.rig) is net
-    rig = fsdata.scale_rig(synthetic.default_rig(0.1), 0.5)  # another rig object, other image size (38x40)
+    rig = synthetic.default_rig(0.1).scaled(0.5)  # another rig object, other image size (38x40)
     bound = bind_network(net, rig, min_depth=0.7)
     assert bound.rig is rig and bound.min_depth == 0.7 and not bound.training
     fresh = OmniMVSNet(rig, **{**net.config, "min_depth": 0.7})
@@ -185,7 +189,7 @@ def _ray_image(rig):
 def test_resize_frame_matches_the_scaled_rig(scale):
     rig = synthetic.default_rig(0.1)
     big, invalid = _ray_image(rig)
-    small_rig = fsdata.scale_rig(rig, scale)
+    small_rig = rig.scaled(scale)
     want, want_invalid = _ray_image(small_rig)
     got = resize_frame({"images": big, "masks": invalid, "name": "x"}, small_rig, scale)
     assert got["name"] == "x" and got["images"].shape == want.shape
@@ -247,13 +251,16 @@ def test_shipped_model_loader(checkpoints, tmp_path, capsys):
     (tmp_path / "models" / "tiny_test.pt").unlink()
     with pytest.raises(FileNotFoundError, match="tiny_test.pt: the weights of shipped model 'tiny_test' are not installed"):
         models.load_pretrained("tiny_test", folder=folder)
-    # the commands take a shipped name where they take a checkpoint, with the same clear error
-    with pytest.raises(FileNotFoundError, match="no shipped model 'no_such_model'"):
-        main(["predict", "no_such_model", "--data", str(tmp_path), "--device", "cpu"])
+    # the commands take a shipped name where they take a checkpoint, with the same clear error (one
+    # line, exit status 2)
+    capsys.readouterr()
+    assert main(["predict", "no_such_model", "--data", str(tmp_path), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no shipped model 'no_such_model'" in err[0], err
 
 
 def test_stitched_panorama_at_the_true_depth_is_the_scene():
-    from fastsweep.demo import stitch_panorama
+    from fastsweep.inference import stitch_panorama
 
     frame = synthetic.make_frame(3, scale=0.15)  # 115x120 images: texture aliasing leaves ~1 % error
     H, W, D = 32, 128, 48

@@ -5,7 +5,9 @@ import torch
 import torch.nn.functional as F
 
 import fastsweep as fs
-from fastsweep import demo, synthetic
+from fastsweep import synthetic
+from fastsweep.classical import classical_sweep
+from fastsweep.evaluate import frame_measures
 
 
 @pytest.fixture(scope="module")
@@ -81,14 +83,15 @@ def test_ground_truth_reprojects_onto_the_same_colour_in_every_camera(frame):
 def test_classical_pipeline_beats_constant_and_confidence_ranks(frame):
     H, W, D = 40, 160, 48
     gt = synthetic.ground_truth(frame.scene, H, W, D, frame.rig.min_depth)
-    res = demo.run_pipeline(frame.rig, frame.images, frame.masks, H, W, D, stride=1, quiet=True)
+    res = classical_sweep(frame.rig, frame.images, frame.masks, H, W, D, stride=1)
     out = res["out"]
-    errs, aucs = demo.evaluate(out, gt, D)
+    m = frame_measures(out.index[0], out.confidence[0], out.entropy[0], out.prob_at_index[0], gt["index"],
+                       gt["valid"], D)
     const = torch.full_like(gt["index"], float(gt["index"].median()))
     const_mae = fs.metrics.index_errors(const, gt["index"], gt["valid"], D)["mae"]
-    assert errs["mae"] < 0.6 * const_mae, (errs, const_mae)
-    assert aucs["c_hat (ours)"] < 0.6 * aucs["random (100*eps)"], aucs
-    assert aucs["c_hat (ours)"] >= aucs["OptAUC"] - 1e-9
+    assert m["mae"] < 0.6 * const_mae, (m, const_mae)
+    assert m["auc_c"] < 0.6 * m["auc_random"], m
+    assert m["auc_c"] >= m["opt_auc"] - 1e-9
     assert res["panorama"].shape == (3, H, W)
 
 

@@ -17,7 +17,8 @@ import fastsweep
 import fastsweep.data as fsdata
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model
-from fastsweep.train import TrainConfig, _Dist, _SyntheticSource, build_network, compute_loss, main, train
+from fastsweep.commands.train import main
+from fastsweep.train import Dist, SyntheticSource, TrainConfig, build_network, compute_loss, train
 
 # a network of a few thousand weights on 38×40 images: a step takes ~0.05 s on one core
 TINY = dict(base_channels=2, num_indices=8, size=(8, 32), image_scale=0.05, progress=False)
@@ -91,7 +92,7 @@ def test_checkpoint_rebuilds_the_network(tmp_path):
     from fastsweep.train import validate
 
     batch = fsdata.synthetic_batch(net.rig, fsdata.validation_seeds(2), (8, 32), 8)
-    again = validate(net, [batch], 8)
+    again = validate(net, [batch])
     assert again == r["last_val"] and set(again) >= {"mae", "rms", "over1", "over3", "over5", "auc_conf", "normal_deg"}
     with pytest.raises(FileNotFoundError, match="nothing.pt"):
         load_model(tmp_path / "nothing.pt")
@@ -131,7 +132,7 @@ def test_trains_for_a_user_rig_in_bf16(tmp_path):
                           val_scenes=1, ckpt_every=0, log_every=1, **TINY))
     assert r["step"] == 2 and all(math.isfinite(v) for _, v in losses_of(r))
     net, ckpt = load_model(r["model"])
-    expect = fsdata.scale_rig(fastsweep.Rig.from_omnimvs_config(config), 0.05)
+    expect = fastsweep.Rig.from_omnimvs_config(config).scaled(0.05)
     assert net.rig.to_dict() == expect.to_dict() and net.min_depth == 1.65
     assert net.rig.cameras[0].image_size == (38, 40) and ckpt["extra"]["train_config"]["amp"] == "bf16"
 
@@ -163,13 +164,13 @@ def _ddp_worker(rank, world, port, out_dir, cfg_kwargs):
     code = 1
     try:
         cfg = TrainConfig(out=out_dir, **cfg_kwargs)
-        dist = _Dist(rank=rank, world=world, local_rank=rank)
+        dist = Dist(rank=rank, world=world, local_rank=rank)
         rig = synthetic.default_rig(cfg.image_scale, min_depth=1.0)
         torch.manual_seed(cfg.seed)
         net = build_network(cfg, rig)
         _freeze_bn(net)
         ddp = torch.nn.parallel.DistributedDataParallel(net)
-        batch = _uneven_valid(_SyntheticSource(cfg, rig, "cpu", dist).batch(0, 1), rank)
+        batch = _uneven_valid(SyntheticSource(cfg, rig, "cpu", dist).batch(0, 1), rank)
         out = ddp(batch["images"], batch["masks"], normals=True)
         loss, parts = compute_loss(out, batch, cfg, dist)
         loss.backward()
@@ -215,7 +216,7 @@ def test_ddp_two_processes_equal_one_process_on_the_combined_batch(tmp_path):
     torch.manual_seed(cfg.seed)
     net = build_network(cfg, rig)
     _freeze_bn(net)
-    batch = _uneven_valid(_SyntheticSource(cfg, rig, "cpu", _Dist()).batch(0, 2), 0)
+    batch = _uneven_valid(SyntheticSource(cfg, rig, "cpu", Dist()).batch(0, 2), 0)
     assert batch["names"][0] == ddp["names"][0]  # rank 0 rendered scene 0 of the combined batch
     out = net(batch["images"], batch["masks"], normals=True)
     loss, parts = compute_loss(out, batch, cfg)

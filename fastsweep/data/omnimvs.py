@@ -1,69 +1,48 @@
-"""The one data module of ``train`` / ``eval`` / ``predict``: batches are dicts.
+"""The OmniMVS-format reader (:class:`OmniMVSDataset`): folders as the public datasets (OmniThings,
+OmniHouse, Sunny/Cloudy/Sunset) ship them::
 
-A batch::
+    root/config.yaml                       rig (OCam models, poses), omnimvs_sweep_min_depth,
+                                           dataset.img_fmt ("cam%d/%04d.png"), start/step/end
+    root/cam1 .. camK/                     the fisheye images (img_fmt % (cam_id, frame))
+    root/omnidepth_gt_640/00001.tiff       inverse depth in 1/m on the equirect grid, float32
+                                           (optional: predict needs none)
+    root/train.txt, root/test.txt          split lists (optional; see below)
 
-    {"images":     (B, K, 3, h, w) float32 in [0, 1] (0 outside each camera's FoV),
-     "masks":      (B, K, h, w) bool, True = invalid (outside the FoV), or None,
-     "gt_index":   (B, H, W) float32 fractional inverse-depth index (q_min = 0), or None,
-     "valid":      (B, H, W) bool, pixels whose ground truth counts, or None,
-     "gt_normals": (B, 3, H, W) float32 unit normals facing the rig centre (NaN where
-                   undefined: mask the normal loss with ``valid & isfinite``), or None,
-     "names":      list[str]}
+Ground truth, as the official OmniMVS code reads and writes it (hyu-cvlab/omnimvs-pytorch,
+``dataset.py`` ``gt_depth_fmt = 'omnidepth_gt_%d/%05d.tiff'`` and ``utils/image.py``
+``writeImageFloat``): a two-page TIFF, page 0 an 8-bit RGB thumbnail (colour-mapped, half
+size), page 1 the float32 inverse depth in 1/m, one channel, deflate-compressed; the folder
+is named by the GT width and the file by the frame number with 5 digits whatever the images'
+format. ``cv2.imread`` reads only the first page (the thumbnail!): pages are read with
+``cv2.imreadmulti`` and the float page is taken. Sunny/Cloudy/Sunset GT covers ±45° (160×640),
+OmniThings/OmniHouse ±90° (320×640, cropped to the central rows for ±45°: here every output row
+samples the GT row at its latitude, which at 160×640 is exactly that crop). As the official
+loader does, holes of infinite depth (q < 1e-3, beyond 1 km) enclosed by finite depth
+(5×5 closing) are invalid; so is any index outside ``[0, D−1]``. A ``.png`` GT (uint16,
+``q = value·q_max/65500``, the official quantised form) is read too.
 
-Two sources:
-
-* :func:`synthetic_batch` / :class:`SyntheticScenes`: fresh scenes of the embedded generator
-  (:mod:`fastsweep.synthetic`), one seed per scene, ray-cast on the training device. Normals are
-  the *analytic* surface normals of the ray-cast hits (exact, no artefacts at depth edges), not
-  the SPEC §3 normals-from-index that datasets without normals need.
-* :class:`OmniMVSDataset`: OmniMVS-format folders as the public datasets (OmniThings,
-  OmniHouse, Sunny/Cloudy/Sunset) ship them::
-
-      root/config.yaml                       rig (OCam models, poses), omnimvs_sweep_min_depth,
-                                             dataset.img_fmt ("cam%d/%04d.png"), start/step/end
-      root/cam1 .. camK/                     the fisheye images (img_fmt % (cam_id, frame))
-      root/omnidepth_gt_640/00001.tiff       inverse depth in 1/m on the equirect grid, float32
-                                             (optional: predict needs none)
-      root/train.txt, root/test.txt          split lists (optional; see below)
-
-  Ground truth, as the official OmniMVS code reads and writes it (hyu-cvlab/omnimvs-pytorch,
-  ``dataset.py`` ``gt_depth_fmt = 'omnidepth_gt_%d/%05d.tiff'`` and ``utils/image.py``
-  ``writeImageFloat``): a two-page TIFF, page 0 an 8-bit RGB thumbnail (colour-mapped, half
-  size), page 1 the float32 inverse depth in 1/m, one channel, deflate-compressed; the folder
-  is named by the GT width and the file by the frame number with 5 digits whatever the images'
-  format. ``cv2.imread`` reads only the first page (the thumbnail!): pages are read with
-  ``cv2.imreadmulti`` and the float page is taken. Sunny/Cloudy/Sunset GT covers ±45° (160×640),
-  OmniThings/OmniHouse ±90° (320×640, cropped to the central rows for ±45°: here every output row
-  samples the GT row at its latitude, which at 160×640 is exactly that crop). As the official
-  loader does, holes of infinite depth (q < 1e-3, beyond 1 km) enclosed by finite depth
-  (5×5 closing) are invalid; so is any index outside ``[0, D−1]``. A ``.png`` GT (uint16,
-  ``q = value·q_max/65500``, the official quantised form) is read too.
-
-  Split lists: the public archives ship none; the official code hard-codes the frames
-  (``utils/dbhelper.py``): Sunny/Cloudy/Sunset train 1–700, test 701–1000; OmniThings train
-  1–4096 and 5121–10240, test 4097–5120; OmniHouse train 1–2048, test 2049–2560. Unofficial
-  loaders use text lists of file names (``omnithings_train.txt``: ``00001.png`` per line).
-  ``split="train"`` looks for ``root/train.txt`` (also ``root/<name>_train.txt``,
-  ``root/splits/train.txt``), else uses the official ranges when the folder is one of those
-  datasets. A list line is a frame number or a file name / path whose stem is the number.
+Split lists: the public archives ship none; the official code hard-codes the frames
+(``utils/dbhelper.py``): Sunny/Cloudy/Sunset train 1–700, test 701–1000; OmniThings train
+1–4096 and 5121–10240, test 4097–5120; OmniHouse train 1–2048, test 2049–2560. Unofficial
+loaders use text lists of file names (``omnithings_train.txt``: ``00001.png`` per line).
+``split="train"`` looks for ``root/train.txt`` (also ``root/<name>_train.txt``,
+``root/splits/train.txt``), else uses the official ranges when the folder is one of those
+datasets. A list line is a frame number or a file name / path whose stem is the number.
 """
 
 from __future__ import annotations
 
 import os
 import re
-import weakref
 from typing import Sequence
 
 import numpy as np
 import torch
 
-from . import synthetic
-from .cameras import Rig
-from .geometry import equirect_rays, inverse_depth_to_index, normals_from_index
+from ..cameras import Rig
+from ..geometry import inverse_depth_to_index, normals_from_index
 
-__all__ = ["SyntheticScenes", "synthetic_batch", "OmniMVSDataset", "collate", "read_inverse_depth", "fov_mask",
-           "OFFICIAL_SPLITS", "VALIDATION_SEED_BASE", "validation_seeds", "training_seeds", "scale_rig"]
+__all__ = ["OmniMVSDataset", "collate", "read_inverse_depth", "OFFICIAL_SPLITS"]
 
 # (train frames, test frames) of the public datasets, as the official OmniMVS code fixes them
 OFFICIAL_SPLITS = {
@@ -73,177 +52,6 @@ OFFICIAL_SPLITS = {
     "omnithings": (list(range(1, 4097)) + list(range(5121, 10241)), list(range(4097, 5121))),
     "omnihouse": (list(range(1, 2049)), list(range(2049, 2561))),
 }
-
-
-def _min_depth(rig: Rig, min_depth):
-    md = rig.min_depth if min_depth is None else min_depth
-    if md is None:
-        raise ValueError("min_depth: the rig has no min_depth (omnimvs_sweep_min_depth); pass one")
-    return float(md)
-
-
-# ---- synthetic scenes ---------------------------------------------------------------------------
-
-
-class SyntheticScenes:
-    """Fresh scenes of :mod:`fastsweep.synthetic` rendered into ``rig`` on ``device``.
-
-    ``scenes(seeds)`` -> a batch dict (module docstring) with one scene per seed
-    (``random_scene(seed)``): the same seed gives the same scene on every device and run. The
-    camera and equirect rays are computed once here, so a step costs only the ray casts.
-
-    Args:
-        rig: the cameras (one image size for all).
-        size: ``(H, W)`` of the ground truth (the network's output size).
-        num_indices: D, for the inverse-depth index ``(D−1)·min_depth/depth``.
-        min_depth: the sweep's minimum depth (default ``rig.min_depth``).
-        batched: cast all scenes of a call together (:class:`synthetic.SceneBatch`); default:
-            on CUDA devices.
-    """
-
-    def __init__(self, rig: Rig, size, num_indices: int, device=None, min_depth=None,
-                 phi_max_deg: float = 45.0, batched: bool | None = None):
-        self.rig, self.size, self.num_indices = rig, (int(size[0]), int(size[1])), int(num_indices)
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.min_depth = _min_depth(rig, min_depth)
-        self.phi_max_deg = float(phi_max_deg)
-        # one cast for all scenes of a batch (synthetic.SceneBatch): on a GPU a cast costs its
-        # ~2000 kernel launches whatever the ray count; on the CPU the per-ray parameter gathers
-        # cost more than they save
-        self.batched = self.device.type == "cuda" if batched is None else bool(batched)
-        valid, self._origins, self._dirs = synthetic.camera_rays(rig, device=self.device)
-        self.valid_pixels = valid  # (K, h, w) True = inside the FoV
-        H, W = self.size
-        self._gt_rays = equirect_rays(H, W, self.phi_max_deg, dtype=torch.float64, device=self.device).reshape(-1, 3)
-
-    def _assemble(self, rgb: torch.Tensor, t: torch.Tensor, n: torch.Tensor, S: int):
-        """Casts of S scenes (camera rays, then GT rays, scene-major) -> the batch tensors."""
-        K, h, w = self.valid_pixels.shape
-        H, W = self.size
-        images = torch.zeros(S, K * h * w, 3, dtype=torch.float32, device=self.device)
-        images[:, self.valid_pixels.reshape(-1)] = rgb.to(torch.float32).reshape(S, -1, 3)
-        images = images.reshape(S, K, h, w, 3).permute(0, 1, 4, 2, 3)
-        rays = self._gt_rays.expand(S, -1, -1)
-        t, n = t.reshape(S, H * W), n.reshape(S, H * W, 3)
-        n = torch.where(((n * rays).sum(-1) > 0)[..., None], -n, n)  # face the rig centre
-        index = (self.num_indices - 1) * self.min_depth / t
-        return (images, index.reshape(S, H, W).float(), (t >= self.min_depth).reshape(S, H, W),
-                n.reshape(S, H, W, 3).permute(0, 3, 1, 2).float())
-
-    def render_scenes(self, scenes):
-        """Scenes -> ``images (S, K, 3, h, w)``, ``gt_index (S, H, W)``, ``valid (S, H, W)``,
-        ``gt_normals (S, 3, H, W)`` (what :func:`synthetic.render` / :func:`synthetic.ground_truth`
-        give, to float rounding)."""
-        S = len(scenes)
-        if self.batched and S > 1:
-            try:
-                cam = synthetic.SceneBatch(scenes, device=self.device, dtype=self._dirs.dtype)
-                gt = synthetic.SceneBatch(scenes, device=self.device, dtype=torch.float64)
-            except ValueError:  # scenes of different layouts: one by one
-                cam = gt = None
-            if cam is not None:
-                N, M = self._dirs.shape[0], self._gt_rays.shape[0]
-                ids = torch.arange(S, device=self.device)
-                rgb, _, _ = cam.cast(self._origins.repeat(S, 1), self._dirs.repeat(S, 1), ids.repeat_interleave(N))
-                _, t, n = gt.cast(torch.zeros(S * M, 3, dtype=torch.float64, device=self.device),
-                                  self._gt_rays.repeat(S, 1), ids.repeat_interleave(M))
-                return self._assemble(rgb, t, n, S)
-        parts = []
-        for sc in scenes:
-            rgb, _, _ = synthetic.cast(sc, self._origins, self._dirs)
-            _, t, n = synthetic.cast(sc, torch.zeros_like(self._gt_rays), self._gt_rays)
-            parts.append(self._assemble(rgb, t, n, 1))
-        return tuple(torch.cat(x) for x in zip(*parts))
-
-    def __call__(self, seeds: Sequence[int]) -> dict:
-        seeds = [int(s) for s in seeds]
-        if not seeds:
-            raise ValueError("seeds: expected at least one seed")
-        images, index, valid, normals = self.render_scenes([synthetic.random_scene(s) for s in seeds])
-        masks = (~self.valid_pixels)[None].expand(len(seeds), -1, -1, -1)
-        return {"images": images.contiguous(), "masks": masks.contiguous(), "gt_index": index,
-                "valid": valid, "gt_normals": normals, "names": [f"synthetic-{s}" for s in seeds]}
-
-
-# Scene seeds: training scene n of a run with seed s is ``s·2^32 + n``; held-out scenes are
-# ``2^62 + j`` whatever the run's seed, so every run (and ``eval --synthetic``) validates on the
-# same scenes and no training run can draw one of them (s < 2^29, n < 2^32).
-VALIDATION_SEED_BASE = 1 << 62
-
-
-def validation_seeds(n: int, start: int = 0) -> list:
-    """Seeds of the held-out synthetic scenes ``start .. start+n−1`` (disjoint from training)."""
-    return [VALIDATION_SEED_BASE + start + j for j in range(int(n))]
-
-
-def training_seeds(seed: int, step: int, rank: int = 0, world: int = 1, per_rank: int = 1,
-                   pool: int | None = None) -> list:
-    """Scene seeds of one rank's share of a training step.
-
-    Global scene number ``n = (step·world + rank)·per_rank + i``, so a run over W ranks with
-    ``per_rank = B/W`` sees the same scenes as one process with batch B, and a resumed run the
-    same scenes as an uninterrupted one. ``pool``: cycle through that many scenes (``n mod
-    pool``; ``pool=1`` repeats one scene, to overfit).
-    """
-    if not 0 <= int(seed) < (1 << 29):
-        raise ValueError(f"seed: expected 0 <= seed < 2**29, got {seed}")
-    first = (int(step) * int(world) + int(rank)) * int(per_rank)
-    nums = [first + i for i in range(int(per_rank))]
-    if pool is not None:
-        nums = [n % int(pool) for n in nums]
-    return [(int(seed) << 32) + n for n in nums]
-
-
-def scale_rig(rig: Rig, scale: float) -> Rig:
-    """The same lenses and poses with images resized by ``scale`` (to train or run small).
-
-    A full-resolution pixel ``u`` lands on ``(u + 0.5)·s − 0.5`` (pixel centres, as
-    ``cv2.resize`` maps them); OCam: centre likewise, ρ polynomial ``inv_poly·s``, direct
-    polynomial ``p_i·s^(1−i)``; Kannala–Brandt: ``fx, fy·s``, centre likewise. Image sizes
-    round to the nearest pixel.
-    """
-    from .cameras import KannalaBrandtModel, OCamModel
-
-    s = float(scale)
-    if not s > 0:
-        raise ValueError(f"scale: expected a positive factor, got {scale}")
-    if s == 1.0:
-        return rig
-    cams = []
-    for cam in rig.cameras:
-        h, w = cam.image_size
-        size = (int(round(h * s)), int(round(w * s)))
-        if isinstance(cam, OCamModel):
-            poly = [p * s ** (1 - i) for i, p in enumerate(cam.poly.tolist())]
-            cams.append(OCamModel(inv_poly=[a * s for a in cam.inv_poly.tolist()], poly=poly,
-                                  center=[(c + 0.5) * s - 0.5 for c in cam.center], affine=list(cam.affine),
-                                  image_size=size, max_fov=cam.max_fov))
-        elif isinstance(cam, KannalaBrandtModel):
-            cams.append(KannalaBrandtModel(fx=cam.fx * s, fy=cam.fy * s, cx=(cam.cx + 0.5) * s - 0.5,
-                                           cy=(cam.cy + 0.5) * s - 0.5, k=list(cam.k), alpha=cam.alpha,
-                                           image_size=size, max_fov=cam.max_fov))
-        else:
-            raise TypeError(f"rig: cannot scale a {type(cam).__name__} camera")
-    return Rig(cams, rig.poses.clone(), min_depth=rig.min_depth)
-
-
-_SCENES_CACHE: "weakref.WeakKeyDictionary[Rig, dict]" = weakref.WeakKeyDictionary()
-
-
-def synthetic_batch(rig: Rig, seeds: Sequence[int], size, num_indices: int, device=None, min_depth=None,
-                    phi_max_deg: float = 45.0, batched: bool | None = None) -> dict:
-    """A batch of fresh synthetic scenes, one per seed, rendered on ``device`` (see
-    :class:`SyntheticScenes`; the renderer of each rig/size/device is kept between calls)."""
-    key = (tuple(int(x) for x in size), int(num_indices), str(torch.device(device) if device is not None else "cpu"),
-           min_depth, float(phi_max_deg), batched)
-    per_rig = _SCENES_CACHE.setdefault(rig, {})
-    if key not in per_rig:
-        per_rig[key] = SyntheticScenes(rig, size, num_indices, device=device, min_depth=min_depth,
-                                       phi_max_deg=phi_max_deg, batched=batched)
-    return per_rig[key](seeds)
-
-
-# ---- OmniMVS-format folders ---------------------------------------------------------------------
 
 
 def read_inverse_depth(path: str) -> np.ndarray:
@@ -271,32 +79,6 @@ def read_inverse_depth(path: str) -> np.ndarray:
             raise ValueError(f"{path}: expected a one-channel 16-bit PNG of quantised inverse depth")
         return img.astype(np.float32)
     raise ValueError(f"{path}: unknown ground-truth format {ext!r} (expected .tiff, .tif or .png)")
-
-
-def fov_mask(cam, stride: int = 1, device=None) -> torch.Tensor:
-    """``cam.valid_mask(stride)`` in closed form: ``(ceil(h/s), ceil(w/s))`` bool, True inside
-    the FoV.
-
-    Both models' projection radius grows monotonically with the angle from the axis on the valid
-    range, so a pixel is inside ``max_fov`` exactly when its radius (after undoing the affine /
-    intrinsics) is at most the radius at ``max_fov/2`` — the test the exact unprojection makes
-    after its Newton solve. Full-resolution masks of the real rigs cost ~0.01 s this way instead
-    of ~10 s (tested equal to ``valid_mask`` on both real rigs); other models fall back to it.
-    """
-    from .cameras import KannalaBrandtModel, OCamModel
-
-    h, w = cam.image_size
-    v = torch.arange(0, h, stride, dtype=torch.float64, device=device)
-    u = torch.arange(0, w, stride, dtype=torch.float64, device=device)
-    vv, uu = torch.meshgrid(v, u, indexing="ij")
-    if isinstance(cam, OCamModel):
-        x, y = cam._undo_affine(torch.stack([uu, vv], -1))
-        return torch.sqrt(x * x + y * y) <= cam._rho_max
-    if isinstance(cam, KannalaBrandtModel):
-        yd = (vv - cam.cy) / cam.fy
-        xd = (uu - cam.cx) / cam.fx - cam.alpha * yd
-        return torch.sqrt(xd * xd + yd * yd) <= cam._thetad_max
-    return cam.valid_mask(stride, device=device)
 
 
 def _frame_number(entry: str, where: str) -> int:
@@ -360,7 +142,10 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         self.rig = Rig.from_omnimvs_config(config)
         self.size = (int(size[0]), int(size[1]))
         self.num_indices = int(num_indices)
-        self.min_depth = _min_depth(self.rig, min_depth)
+        md = self.rig.min_depth if min_depth is None else min_depth
+        if md is None:
+            raise ValueError(f"{config}: no omnimvs_sweep_min_depth in the config; pass min_depth")
+        self.min_depth = float(md)
         self.phi_max_deg = float(phi_max_deg)
         cfg = self.rig.config
         ds = cfg.get("dataset") or {}
@@ -457,7 +242,7 @@ class OmniMVSDataset(torch.utils.data.Dataset):
                 if img is not None and tuple(img.shape) == tuple(self.rig.cameras[k].image_size):
                     out.append(torch.from_numpy(img != 0))
                 else:
-                    out.append(~fov_mask(self.rig.cameras[k]))
+                    out.append(~self.rig.cameras[k].valid_mask())
             self._masks = torch.stack(out)
         return self._masks
 

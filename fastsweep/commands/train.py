@@ -1,0 +1,106 @@
+"""``fastsweep train``: train :class:`fastsweep.nn.OmniMVSNet` with the paper's recipe
+(:mod:`fastsweep.train` holds the loop; this is its command line)."""
+
+from __future__ import annotations
+
+import os
+
+from .args import (ArgumentParser, device, nonnegative_float, nonnegative_int, positive_float, positive_int, run,
+                   size_wh)
+
+__all__ = ["build_parser", "config_from_args", "main"]
+
+PROG = "fastsweep train"
+LOSSES = ("conf", "ent", "conf+normal")  # fastsweep.train.LOSSES (not imported: --help needs no torch)
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(
+        prog=PROG,
+        description="Train the paper's network (OmniMVS + confidence + normal head) on fresh synthetic scenes "
+                    "or an OmniMVS-format dataset. Recipe: SGD lr 0.003 (momentum 0.9), batch 4, "
+                    "lambda_v=0.5, lambda_c=1, lambda_n=1.")
+    p.add_argument("--out", default="runs/train", metavar="DIR",
+                   help="output folder (checkpoints, metrics.jsonl, plots); a fresh run refuses one that holds a run")
+    p.add_argument("--loss", choices=LOSSES, default="conf+normal",
+                   help="the paper's guidance: L_conf, L_ent (OmniMVS), or L_conf + lambda_n L_normal")
+    p.add_argument("--steps", type=nonnegative_int, default=10000, help="optimiser steps")
+    p.add_argument("--time-budget", type=positive_float, default=None, metavar="SECONDS",
+                   help="stop after this much training time, then save and validate (default: none)")
+    p.add_argument("--batch-size", type=positive_int, default=4, help="global batch, split over DDP ranks")
+    p.add_argument("--lr", type=positive_float, default=0.003, help="SGD learning rate")
+    p.add_argument("--momentum", type=nonnegative_float, default=0.9, help="SGD momentum in [0, 1) (the paper gives none)")
+    p.add_argument("--weight-decay", type=nonnegative_float, default=0.0, help="SGD weight decay")
+    p.add_argument("--lambda-c", type=nonnegative_float, default=1.0, help="weight of -log c_hat in L_conf")
+    p.add_argument("--lambda-h", type=nonnegative_float, default=1.0, help="weight of the entropy term in L_ent")
+    p.add_argument("--entropy-k", type=positive_float, default=10.0, help="k of L_ent's max(h_hat - log k, 0)")
+    p.add_argument("--lambda-n", type=nonnegative_float, default=1.0, help="weight of L_normal")
+    p.add_argument("--lambda-v", type=positive_float, default=0.5, help="lambda_v of the confidence sigma(lambda_v v_hat)")
+    p.add_argument("--base-channels", type=positive_int, default=8, metavar="C", help="C (the paper: 16, 8, 4)")
+    p.add_argument("--num-indices", type=positive_int, default=96, metavar="D", help="inverse-depth hypotheses D")
+    p.add_argument("--size", type=size_wh, default="640x160", metavar="WxH", help="equirect output width x height")
+    p.add_argument("--image-scale", type=positive_float, default=1.0,
+                   help="scale of the synthetic rig's images (0.5: 384x400 for the default rig)")
+    p.add_argument("--rig", default=None, metavar="CONFIG",
+                   help="OmniMVS config.yaml of the rig to train for (default: the embedded rig)")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="OmniMVS-format dataset with ground truth (default: fresh synthetic scenes)")
+    p.add_argument("--split", default="train", help="split of --data to train on ('none': every frame)")
+    p.add_argument("--min-depth", type=positive_float, default=None, metavar="M",
+                   help="nearest sphere in metres (default: the rig's)")
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="scene seeds and initial weights")
+    p.add_argument("--scene-pool", type=positive_int, default=None, metavar="N",
+                   help="cycle through N training scenes (1: overfit one; default: a fresh scene every time)")
+    p.add_argument("--val-scenes", type=nonnegative_int, default=8, help="held-out scenes (or test frames); 0: none")
+    p.add_argument("--val-every", type=nonnegative_int, default=500, help="validate every N steps (0: at the end only)")
+    p.add_argument("--ckpt-every", type=nonnegative_int, default=1000,
+                   help="write checkpoint.pt every N steps (0: at the end only)")
+    p.add_argument("--log-every", type=positive_int, default=10, help="one metrics.jsonl row per N steps")
+    p.add_argument("--keep-checkpoints", action="store_true", help="keep checkpoint-<step>.pt files too")
+    p.add_argument("--device", type=device, default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
+    p.add_argument("--amp", choices=("none", "bf16"), default="none", help="bfloat16 autocast")
+    p.add_argument("--ops", choices=("fused", "reference"), default="fused",
+                   help="the fastsweep kernels, or the pure-PyTorch references")
+    p.add_argument("--activation-checkpoint", action="store_true", help="recompute the 3D blocks in backward")
+    p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CKPT",
+                   help="continue a run from its checkpoint (bare --resume: <out>/checkpoint.pt)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def config_from_args(args, argv=None):
+    from ..train import TrainConfig
+
+    return TrainConfig(
+        out=args.out, steps=args.steps, time_budget_s=args.time_budget, batch_size=args.batch_size, lr=args.lr,
+        momentum=args.momentum, weight_decay=args.weight_decay, loss=args.loss, lambda_c=args.lambda_c,
+        lambda_h=args.lambda_h, entropy_k=args.entropy_k, lambda_n=args.lambda_n, lambda_v=args.lambda_v,
+        base_channels=args.base_channels, num_indices=args.num_indices, size=args.size,
+        image_scale=args.image_scale, rig=args.rig, data=args.data,
+        split=None if str(args.split).lower() == "none" else args.split, min_depth=args.min_depth, seed=args.seed,
+        scene_pool=args.scene_pool, val_scenes=args.val_scenes, val_every=args.val_every,
+        ckpt_every=args.ckpt_every, log_every=args.log_every, keep_checkpoints=args.keep_checkpoints,
+        device=args.device, amp=args.amp, ops=args.ops, activation_checkpoint=args.activation_checkpoint,
+        resume=args.resume, progress=not args.no_progress,
+        extra={"command": "fastsweep train " + " ".join(argv)} if argv is not None else {})
+
+
+def train_command(args, argv) -> int:
+    import json
+
+    from ..train import train
+
+    res = train(config_from_args(args, argv))
+    if int(os.environ.get("RANK", "0")) == 0:
+        summary = {k: res.get(k) for k in ("step", "model", "checkpoint", "last_val", "scenes_per_s",
+                                           "peak_memory_mb", "train_time_s")}
+        print(json.dumps(summary, indent=1))
+    return 0
+
+
+def main(argv=None) -> int:
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    return run(PROG, train_command, args, argv)

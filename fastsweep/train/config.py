@@ -1,0 +1,108 @@
+"""What a training run depends on: :class:`TrainConfig`, checked in full before any work."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Optional
+
+__all__ = ["TrainConfig", "LOSSES", "RUN_FIELDS"]
+
+LOSSES = ("conf", "ent", "conf+normal")
+
+# fields of a run that a resumed run takes from its checkpoint (they define the run); the
+# others (how long, how often, where, on what device) come from the new command
+RUN_FIELDS = ("loss", "base_channels", "num_indices", "size", "image_scale", "rig", "data", "split", "min_depth",
+              "phi_max_deg", "seed", "scene_pool", "batch_size", "lr", "momentum", "weight_decay", "lambda_c",
+              "lambda_h", "entropy_k", "lambda_n", "lambda_v", "val_scenes", "amp")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (``fastsweep train --help`` lists the same).
+
+    Every field is checked when the config is made (a ``ValueError`` naming the field), so a bad
+    value stops the run before it renders a scene or builds a network.
+    """
+
+    out: str = "runs/train"
+    steps: int = 10000
+    time_budget_s: Optional[float] = None  # stop early once this much training time has passed
+    batch_size: int = 4  # global batch (the paper's 4), split over DDP ranks
+    lr: float = 0.003
+    momentum: float = 0.9
+    weight_decay: float = 0.0
+    loss: str = "conf+normal"
+    lambda_c: float = 1.0
+    lambda_h: float = 1.0
+    entropy_k: float = 10.0
+    lambda_n: float = 1.0
+    lambda_v: float = 0.5
+    base_channels: int = 8
+    num_indices: int = 96
+    size: tuple = (160, 640)  # (H, W) of the equirect output
+    image_scale: float = 1.0  # synthetic rig's image scale (0.5: 384×400 images of the default rig)
+    rig: Optional[str] = None  # OmniMVS config.yaml of the rig to train for (synthetic data)
+    data: Optional[str] = None  # OmniMVS-format dataset with ground truth instead of synthetic scenes
+    split: Optional[str] = "train"  # of --data; None: every frame
+    min_depth: Optional[float] = None  # default: the rig's (1 m for the default rig)
+    phi_max_deg: float = 45.0
+    seed: int = 0
+    scene_pool: Optional[int] = None  # cycle through this many training scenes (1: one scene, to overfit)
+    val_scenes: int = 8
+    val_every: int = 500
+    ckpt_every: int = 1000
+    log_every: int = 10
+    keep_checkpoints: bool = False  # also keep checkpoint-<step>.pt at every checkpoint
+    device: str = "auto"
+    amp: str = "none"  # or "bf16"
+    ops: str = "fused"
+    activation_checkpoint: bool = False
+    resume: Optional[str] = None  # a checkpoint path, or "auto": <out>/checkpoint.pt
+    progress: bool = True
+    extra: dict = field(default_factory=dict)  # recorded in the checkpoints (e.g. the command line)
+
+    def __post_init__(self):
+        self.size = tuple(int(s) for s in self.size)
+        if len(self.size) != 2 or min(self.size) < 1:
+            raise ValueError(f"size: expected (H, W) of positive sizes, got {self.size}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss: expected one of {LOSSES}, got {self.loss!r}")
+        if self.amp not in ("none", "bf16"):
+            raise ValueError(f"amp: expected 'none' or 'bf16', got {self.amp!r}")
+        if self.ops not in ("fused", "reference"):
+            raise ValueError(f"ops: expected 'fused' or 'reference', got {self.ops!r}")
+        at_least = {"batch_size": 1, "base_channels": 1, "num_indices": 2, "log_every": 1, "steps": 0,
+                    "val_scenes": 0, "val_every": 0, "ckpt_every": 0}
+        for name, lo in at_least.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < lo:
+                raise ValueError(f"{name}: expected an integer >= {lo}, got {v!r}")
+        if self.scene_pool is not None and (not isinstance(self.scene_pool, int) or self.scene_pool < 1):
+            raise ValueError(f"scene_pool: expected an integer >= 1 (or None: fresh scenes), got {self.scene_pool!r}")
+        if not (isinstance(self.seed, int) and 0 <= self.seed < (1 << 29)):
+            raise ValueError(f"seed: expected an integer in [0, 2**29), got {self.seed!r}")
+        finite = {"lr": (0.0, False), "weight_decay": (0.0, True), "lambda_c": (0.0, True), "lambda_h": (0.0, True),
+                  "lambda_n": (0.0, True), "lambda_v": (0.0, False), "entropy_k": (1.0, True),
+                  "image_scale": (0.0, False), "phi_max_deg": (0.0, False)}
+        for name, (lo, inclusive) in finite.items():
+            v = float(getattr(self, name))
+            if not math.isfinite(v) or v < lo or (v == lo and not inclusive):
+                raise ValueError(f"{name}: expected a finite number {'>=' if inclusive else '>'} {lo:g}, "
+                                 f"got {getattr(self, name)!r}")
+        if not (math.isfinite(float(self.momentum)) and 0.0 <= self.momentum < 1.0):
+            raise ValueError(f"momentum: expected a number in [0, 1), got {self.momentum!r}")
+        if self.phi_max_deg > 90.0:
+            raise ValueError(f"phi_max_deg: expected at most 90 degrees, got {self.phi_max_deg!r}")
+        if self.min_depth is not None and not (math.isfinite(float(self.min_depth)) and self.min_depth > 0):
+            raise ValueError(f"min_depth: expected a positive number of metres, got {self.min_depth!r}")
+        if self.time_budget_s is not None and not (float(self.time_budget_s) > 0):
+            raise ValueError(f"time_budget_s: expected a positive number of seconds, got {self.time_budget_s!r}")
+        if self.data is not None and self.image_scale != 1.0:
+            raise ValueError("image_scale: not supported with data (the dataset's images are used as they are)")
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["size"] = list(self.size)
+        return d

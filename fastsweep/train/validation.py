@@ -1,0 +1,24 @@
+"""Validation during training: the evaluation loop of ``fastsweep eval`` on the held-out
+batches, reduced to the measures the training log keeps."""
+
+from __future__ import annotations
+
+from ..evaluate import evaluate_network
+
+__all__ = ["VALIDATION_KEYS", "validate"]
+
+# training-log key -> fastsweep.evaluate measure
+VALIDATION_KEYS = {"mae": "mae", "rms": "rms", "over1": "over1", "over3": "over3", "over5": "over5",
+                   "auc_conf": "auc_c", "opt_auc": "opt_auc", "normal_deg": "head_normal_mean"}
+
+
+def validate(net, batches, amp: str = "none") -> dict:
+    """The paper's measures of ``net`` on ``batches`` (:func:`fastsweep.evaluate.evaluate_network`:
+    eval mode, no gradients, the network's mode restored): MAE, RMS, > 1/3/5 % of the index error
+    (Table II), the AUC of ĉ and its OptAUC (Table I), and the head's mean normal angle in degrees
+    when the network has one. ``{}`` without batches."""
+    batches = list(batches)
+    if not batches:
+        return {}
+    m = evaluate_network(net, batches, amp=amp, plane_fit=False)["measures"]
+    return {k: m[v] for k, v in VALIDATION_KEYS.items() if v in m}
