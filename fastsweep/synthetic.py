@@ -62,7 +62,10 @@ def default_rig(scale: float = 1.0, min_depth: float = 1.0) -> Rig:
     return Rig([cam] * 4, poses, min_depth=min_depth)
 
 
-# ---- primitives: each returns (t, outward normal) for rays o + t·d (t = inf where missed) ----------
+# ---- the intersector: one set of formulas for one scene or many ---------------------------------
+# Each primitive returns (t, outward normal) for rays o + t·d (t = inf where missed). Parameters
+# come either as one scene's ((3,), scalars: broadcast over the rays) or per ray ((N, 3), (N,):
+# SceneBatch gathers each ray's scene), so one scene and a batch of scenes share every formula.
 
 
 def _room(o, d, lo, hi):
@@ -76,12 +79,10 @@ def _room(o, d, lo, hi):
     return t, n
 
 
-def _box(o, d, centre, half, yaw):
-    """A box rotated by ``yaw`` about the vertical axis."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    R = torch.tensor([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]], dtype=o.dtype, device=o.device)  # box -> world
-    ol = (o - centre) @ R
-    dl = d @ R
+def _box(o, d, centre, half, R):
+    """A box of half sizes ``half`` at ``centre``, box-to-world rotation ``R`` ((3, 3) or (N, 3, 3))."""
+    ol = ((o - centre)[:, :, None] * R).sum(1)  # (o − c) @ R, row vectors
+    dl = (d[:, :, None] * R).sum(1)
     inv = 1.0 / dl
     t1 = (-half - ol) * inv
     t2 = (half - ol) * inv
@@ -93,7 +94,7 @@ def _box(o, d, centre, half, yaw):
     t = torch.where(hit, tn, torch.full_like(tn, math.inf))
     nl = torch.zeros_like(o)
     nl.scatter_(-1, axis[:, None], -torch.sign(dl.gather(-1, axis[:, None])))
-    return t, nl @ R.T
+    return t, (R * nl[:, None, :]).sum(-1)  # nl @ R.T
 
 
 def _sphere(o, d, centre, radius):
@@ -104,7 +105,7 @@ def _sphere(o, d, centre, radius):
     t = -b - torch.sqrt(disc.clamp_min(0))
     hit = (disc >= 0) & (t > 1e-6)
     t = torch.where(hit, t, torch.full_like(t, math.inf))
-    n = (oc + t[:, None] * d) / radius
+    n = (oc + t[:, None] * d) / radius[..., None]
     return t, n
 
 
@@ -117,7 +118,8 @@ def _panel(o, d, centre, normal, u_axis, half_u, half_v):
     inside = ((p * u_axis).sum(-1).abs() <= half_u) & ((p * v_axis).sum(-1).abs() <= half_v)
     hit = inside & (t > 1e-6) & torch.isfinite(t)
     t = torch.where(hit, t, torch.full_like(t, math.inf))
-    return t, normal.expand_as(o)
+    return t, normal
+
 
 
 @dataclass
@@ -133,70 +135,11 @@ class Scene:
     def intersect(self, o: torch.Tensor, d: torch.Tensor):
         """Nearest hit of rays ``o, d: (N, 3)``: distance ``(N,)``, outward normal ``(N, 3)``,
         surface id ``(N,)`` (0 = room)."""
-        dev, dt = o.device, o.dtype
-        lo = torch.tensor(self.room_lo, dtype=dt, device=dev)
-        hi = torch.tensor(self.room_hi, dtype=dt, device=dev)
-        t, n = _room(o, d, lo, hi)
-        sid = torch.zeros(o.shape[0], dtype=torch.long, device=dev)
-        for i, ob in enumerate(self.objects, start=1):
-            p = {k: (torch.tensor(v, dtype=dt, device=dev) if isinstance(v, list) else v) for k, v in ob["params"].items()}
-            if ob["kind"] == "box":
-                ti, ni = _box(o, d, p["centre"], p["half"], p["yaw"])
-            elif ob["kind"] == "sphere":
-                ti, ni = _sphere(o, d, p["centre"], p["radius"])
-            else:
-                ti, ni = _panel(o, d, p["centre"], p["normal"], p["u_axis"], p["half_u"], p["half_v"])
-            closer = ti < t
-            t = torch.where(closer, ti, t)
-            n = torch.where(closer[:, None], ni, n)
-            sid = torch.where(closer, torch.full_like(sid, i), sid)
-        return t, n, sid
-
-    def _noise(self, p: torch.Tensor, freq: float, salt: int) -> torch.Tensor:
-        table = self.noise_table.to(p.device, p.dtype)
-        q = p * freq
-        i = torch.floor(q)
-        f = q - i
-        s = f * f * (3 - 2 * f)
-        i = i.long()
-        acc = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
-        for dx in (0, 1):
-            for dy in (0, 1):
-                for dz in (0, 1):
-                    h = ((i[:, 0] + dx) * 73856093) ^ ((i[:, 1] + dy) * 19349663) ^ ((i[:, 2] + dz) * 83492791) ^ salt
-                    val = table[h & (table.numel() - 1)]
-                    wx = s[:, 0] if dx else 1 - s[:, 0]
-                    wy = s[:, 1] if dy else 1 - s[:, 1]
-                    wz = s[:, 2] if dz else 1 - s[:, 2]
-                    acc = acc + val * wx * wy * wz
-        return acc
+        return SceneBatch([self], device=o.device, dtype=o.dtype).intersect(o, d)
 
     def shade(self, p: torch.Tensor, n: torch.Tensor, sid: torch.Tensor) -> torch.Tensor:
         """View-independent RGB in [0, 1] of surface points ``p (N, 3)`` -> ``(N, 3)``."""
-        colours = torch.tensor([ob["colour"] for ob in [{"colour": self.room_colour}] + self.objects],
-                               dtype=p.dtype, device=p.device)
-        salts = torch.tensor([7919 * (k + 1) for k in range(len(self.objects) + 1)], device=p.device)
-        base = colours[sid]
-        salt = salts[sid]
-        fbm = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
-        amp, tot = 1.0, 0.0
-        for octave, freq in enumerate((1.1, 2.3, 4.9, 9.7)):
-            fbm = fbm + amp * self._noise(p + 0.37 * octave, freq, int(octave * 1013))
-            tot += amp
-            amp *= 0.7
-        fbm = ((fbm / tot - 0.5) * 2.2 + 0.5).clamp(0, 1)  # value noise averages out: stretch it
-        # a second, object-dependent pattern: stripes along a direction that depends on the object
-        ang = salt.to(p.dtype) * 0.618
-        stripe_dir = torch.stack([torch.cos(ang), 0.5 * torch.sin(3 * ang), torch.sin(ang)], -1)
-        stripes = 0.5 + 0.5 * torch.sin(9.0 * (p * stripe_dir).sum(-1) + 4.0 * fbm)
-        tex = 0.15 + 0.75 * fbm + 0.1 * stripes
-        light = 0.45 + 0.55 * (n * _LIGHT.to(p.device, p.dtype)).sum(-1).clamp_min(0)
-        rgb = base * tex[:, None] * light[:, None]
-        # colour noise, a different field per channel: the same grey never repeats in another hue
-        tint = torch.stack([self._noise(p, 1.7, 555 + 97 * c) + 0.5 * self._noise(p, 3.9, 777 + 31 * c)
-                            for c in range(3)], -1) / 1.5
-        tint = 0.45 * (tint - 0.5) * light[:, None]
-        return (rgb + tint).clamp(0, 1)
+        return SceneBatch([self], device=p.device, dtype=p.dtype).shade(p, n, sid)
 
     room_colour: list = field(default_factory=lambda: [0.85, 0.8, 0.7])
 
@@ -267,17 +210,11 @@ def render(scene: Scene, rig: Rig, device=None, dtype=torch.float32, chunk: int 
         rgb = torch.zeros(h * w, 3, dtype=dtype, device=d.device)
         cols = []
         for s in range(0, d.shape[0], chunk):
-            cols.append(_cast(scene, o[s:s + chunk], d[s:s + chunk])[0])
+            cols.append(cast(scene, o[s:s + chunk], d[s:s + chunk], chunk=chunk)[0])
         rgb[valid] = torch.cat(cols) if cols else rgb[valid]
         images.append(rgb.reshape(h, w, 3))
         masks.append(valid.reshape(h, w))
     return torch.stack(images), torch.stack(masks)
-
-
-def _cast(scene, o, d):
-    t, n, sid = scene.intersect(o, d)
-    p = o + t[:, None] * d
-    return scene.shade(p, n, sid), t, n
 
 
 def cast(scene: Scene, origins: torch.Tensor, dirs: torch.Tensor, chunk: int = 1 << 20):
@@ -286,71 +223,23 @@ def cast(scene: Scene, origins: torch.Tensor, dirs: torch.Tensor, chunk: int = 1
     device. :func:`render` and :func:`ground_truth` are this on camera / equirect rays; callers
     that render many scenes with one rig keep the rays and call this (no unprojection per scene).
     """
-    if origins.shape != dirs.shape or dirs.ndim != 2 or dirs.shape[-1] != 3:
-        raise ValueError(f"origins, dirs: expected two (N, 3) tensors, got {tuple(origins.shape)} and "
-                         f"{tuple(dirs.shape)}")
-    parts = [_cast(scene, origins[s:s + chunk], dirs[s:s + chunk]) for s in range(0, dirs.shape[0], chunk)]
-    if not parts:
-        empty = dirs.new_zeros(0)
-        return dirs.new_zeros(0, 3), empty, dirs.new_zeros(0, 3)
-    return tuple(torch.cat(x) for x in zip(*parts))
+    return SceneBatch([scene], device=dirs.device, dtype=dirs.dtype).cast(origins, dirs, None, chunk=chunk)
 
 
-# ---- several scenes in one cast ------------------------------------------------------------------
+# ---- scenes cast together ---------------------------------------------------------------------------
 # On a GPU a cast is ~2000 small elementwise kernels whatever the ray count, so scenes cast one
 # by one cost launch time, not arithmetic. Scenes of one layout (the same object kinds in the
 # same order, as every random_scene() with default counts) are cast together: each ray carries
-# its scene's index and gathers that scene's parameters. Same formulas as the per-scene path
-# (Scene.intersect / Scene.shade), applied per ray.
-
-
-def _box_rays(o, d, centre, half, R):
-    """:func:`_box` with per-ray ``centre, half (N, 3)`` and box-to-world ``R (N, 3, 3)``."""
-    ol = ((o - centre)[:, :, None] * R).sum(1)  # (o − c) @ R, row vectors
-    dl = (d[:, :, None] * R).sum(1)
-    inv = 1.0 / dl
-    t1 = (-half - ol) * inv
-    t2 = (half - ol) * inv
-    tmin = torch.minimum(t1, t2)
-    tmax = torch.maximum(t1, t2)
-    tn, axis = tmin.max(-1)
-    tf = tmax.min(-1).values
-    hit = (tn <= tf) & (tn > 1e-6)
-    t = torch.where(hit, tn, torch.full_like(tn, math.inf))
-    nl = torch.zeros_like(o)
-    nl.scatter_(-1, axis[:, None], -torch.sign(dl.gather(-1, axis[:, None])))
-    return t, (R * nl[:, None, :]).sum(-1)  # nl @ R.T
-
-
-def _sphere_rays(o, d, centre, radius):
-    oc = o - centre
-    b = (oc * d).sum(-1)
-    c = (oc * oc).sum(-1) - radius * radius
-    disc = b * b - c
-    t = -b - torch.sqrt(disc.clamp_min(0))
-    hit = (disc >= 0) & (t > 1e-6)
-    t = torch.where(hit, t, torch.full_like(t, math.inf))
-    n = (oc + t[:, None] * d) / radius[:, None]
-    return t, n
-
-
-def _panel_rays(o, d, centre, normal, u_axis, half_u, half_v):
-    v_axis = torch.tensor([0.0, 1.0, 0.0], dtype=o.dtype, device=o.device)
-    denom = (d * normal).sum(-1)
-    t = ((centre - o) * normal).sum(-1) / denom
-    p = o + t[:, None] * d - centre
-    inside = ((p * u_axis).sum(-1).abs() <= half_u) & ((p * v_axis).sum(-1).abs() <= half_v)
-    hit = inside & (t > 1e-6) & torch.isfinite(t)
-    t = torch.where(hit, t, torch.full_like(t, math.inf))
-    return t, normal
+# its scene's index and gathers that scene's parameters. One scene takes its parameters as they
+# are (broadcast, no gather): on the CPU the per-ray gathers cost more than they save.
 
 
 class SceneBatch:
     """Scenes of one layout, cast together: ``SceneBatch(scenes).cast(o, d, scene)``.
 
     ``scenes``: :class:`Scene` objects whose object kinds match one by one (every
-    :func:`random_scene` with its default counts does); :meth:`cast` equals
-    :func:`cast` of ``scenes[scene[i]]`` for every ray i, to float rounding.
+    :func:`random_scene` with its default counts does); :meth:`cast` equals :func:`cast` of
+    ``scenes[scene[i]]`` for every ray i (the same formulas; :func:`cast` is a SceneBatch of one).
     """
 
     def __init__(self, scenes, device=None, dtype=torch.float32):
@@ -389,18 +278,23 @@ class SceneBatch:
         self.table_size = scenes[0].noise_table.numel()
         self.tables = torch.stack([sc.noise_table for sc in scenes]).to(device, dtype).reshape(-1)
 
-    def intersect(self, o, d, scene):
-        lo, hi = self.room_lo[scene], self.room_hi[scene]
-        t, n = _room(o, d, lo, hi)
+    def _pick(self, v: torch.Tensor, scene):
+        """Scene parameters for the rays: broadcast for one scene, gathered per ray otherwise."""
+        return v[0] if scene is None or self.n == 1 else v[scene]
+
+    def intersect(self, o, d, scene=None):
+        """Nearest hit of rays ``o, d (N, 3)`` of scenes ``scene (N,)`` long (None: scene 0 for
+        all): distance ``(N,)``, outward normal ``(N, 3)``, surface id ``(N,)`` (0 = room)."""
+        t, n = _room(o, d, self._pick(self.room_lo, scene), self._pick(self.room_hi, scene))
         sid = torch.zeros(o.shape[0], dtype=torch.long, device=o.device)
         for i, (kind, p) in enumerate(zip(self.kinds, self.params), start=1):
-            q = {k: v[scene] for k, v in p.items()}
+            q = {k: self._pick(v, scene) for k, v in p.items()}
             if kind == "box":
-                ti, ni = _box_rays(o, d, q["centre"], q["half"], q["R"])
+                ti, ni = _box(o, d, q["centre"], q["half"], q["R"])
             elif kind == "sphere":
-                ti, ni = _sphere_rays(o, d, q["centre"], q["radius"])
+                ti, ni = _sphere(o, d, q["centre"], q["radius"])
             else:
-                ti, ni = _panel_rays(o, d, q["centre"], q["normal"], q["u_axis"], q["half_u"], q["half_v"])
+                ti, ni = _panel(o, d, q["centre"], q["normal"], q["u_axis"], q["half_u"], q["half_v"])
             closer = ti < t
             t = torch.where(closer, ti, t)
             n = torch.where(closer[:, None], ni, n)
@@ -425,40 +319,49 @@ class SceneBatch:
                     acc = acc + val * wx * wy * wz
         return acc
 
-    def shade(self, p, n, sid, scene):
-        base_colour = self.colours[scene, sid]
+    def shade(self, p, n, sid, scene=None):
+        """View-independent RGB in [0, 1] of surface points ``p (N, 3)`` with normals ``n`` and
+        surface ids ``sid`` of scenes ``scene`` -> ``(N, 3)``."""
+        base_colour = self._pick(self.colours, scene)[sid] if scene is None or self.n == 1 \
+            else self.colours[scene, sid]
         salts = torch.tensor([7919 * (k + 1) for k in range(len(self.kinds) + 1)], device=p.device)
         salt = salts[sid]
-        base = scene * self.table_size
+        base = 0 if scene is None or self.n == 1 else scene * self.table_size
         fbm = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
         amp, tot = 1.0, 0.0
         for octave, freq in enumerate((1.1, 2.3, 4.9, 9.7)):
             fbm = fbm + amp * self._noise(p + 0.37 * octave, freq, int(octave * 1013), base)
             tot += amp
             amp *= 0.7
-        fbm = ((fbm / tot - 0.5) * 2.2 + 0.5).clamp(0, 1)
+        fbm = ((fbm / tot - 0.5) * 2.2 + 0.5).clamp(0, 1)  # value noise averages out: stretch it
+        # a second, object-dependent pattern: stripes along a direction that depends on the object
         ang = salt.to(p.dtype) * 0.618
         stripe_dir = torch.stack([torch.cos(ang), 0.5 * torch.sin(3 * ang), torch.sin(ang)], -1)
         stripes = 0.5 + 0.5 * torch.sin(9.0 * (p * stripe_dir).sum(-1) + 4.0 * fbm)
         tex = 0.15 + 0.75 * fbm + 0.1 * stripes
         light = 0.45 + 0.55 * (n * _LIGHT.to(p.device, p.dtype)).sum(-1).clamp_min(0)
         rgb = base_colour * tex[:, None] * light[:, None]
+        # colour noise, a different field per channel: the same grey never repeats in another hue
         tint = torch.stack([self._noise(p, 1.7, 555 + 97 * c, base) + 0.5 * self._noise(p, 3.9, 777 + 31 * c, base)
                             for c in range(3)], -1) / 1.5
         tint = 0.45 * (tint - 0.5) * light[:, None]
         return (rgb + tint).clamp(0, 1)
 
-    def cast(self, origins, dirs, scene, chunk: int = 1 << 21):
-        """Rays ``origins, dirs (N, 3)`` of scenes ``scene (N,)`` long -> colour ``(N, 3)``,
-        distance ``(N,)``, outward normal ``(N, 3)`` (as :func:`cast`)."""
-        if origins.shape != dirs.shape or dirs.ndim != 2 or dirs.shape[-1] != 3 or scene.shape != dirs.shape[:1]:
+    def cast(self, origins, dirs, scene=None, chunk: int = 1 << 21):
+        """Rays ``origins, dirs (N, 3)`` of scenes ``scene (N,)`` long (None: scene 0 for all) ->
+        colour ``(N, 3)``, distance ``(N,)``, outward normal ``(N, 3)``, in the rays' device."""
+        if origins.shape != dirs.shape or dirs.ndim != 2 or dirs.shape[-1] != 3 or \
+                (scene is not None and scene.shape != dirs.shape[:1]):
             raise ValueError(f"origins, dirs, scene: expected (N, 3), (N, 3), (N,), got {tuple(origins.shape)}, "
                              f"{tuple(dirs.shape)}, {tuple(scene.shape)}")
         if dirs.dtype != self.dtype:
             raise ValueError(f"dirs: expected {self.dtype} like the SceneBatch, got {dirs.dtype}")
+        if dirs.shape[0] == 0:
+            return dirs.new_zeros(0, 3), dirs.new_zeros(0), dirs.new_zeros(0, 3)
         outs = []
         for s in range(0, dirs.shape[0], chunk):
-            o, d, sc = origins[s:s + chunk], dirs[s:s + chunk], scene[s:s + chunk]
+            o, d = origins[s:s + chunk], dirs[s:s + chunk]
+            sc = None if scene is None else scene[s:s + chunk]
             t, n, sid = self.intersect(o, d, sc)
             p = o + t[:, None] * d
             outs.append((self.shade(p, n, sid, sc), t, n))
@@ -499,7 +402,7 @@ def ground_truth(scene: Scene, H: int, W: int, num_indices: int, min_depth: floa
     """
     rays = equirect_rays(H, W, phi_max_deg, dtype=torch.float64, device=device).reshape(-1, 3)
     o = torch.zeros_like(rays)
-    col, t, n = _cast(scene, o, rays)
+    col, t, n = cast(scene, o, rays)
     n = torch.where(((n * rays).sum(-1) > 0)[:, None], -n, n)
     index = (num_indices - 1) * min_depth / t
     return {
