@@ -289,6 +289,8 @@ class OCamModel(CameraModel):
 
 def _counted(values, what: str) -> list[float]:
     vals = [float(v) for v in values]
+    if not vals:
+        raise ValueError(f"{what}: expected the coefficient count followed by the coefficients, got nothing")
     n = int(vals[0])
     if n != len(vals) - 1:
         raise ValueError(f"{what}: leading count {n} does not match {len(vals) - 1} coefficients")
@@ -529,23 +531,41 @@ class Rig:
         import yaml
 
         path = os.fspath(path)
-        with open(path) as fh:
-            cfg = yaml.safe_load(fh)
-        if not isinstance(cfg, dict) or "cameras" not in cfg:
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"{path}: OmniMVS config not found")
+        try:
+            with open(path) as fh:
+                cfg = yaml.safe_load(fh)
+        except (yaml.YAMLError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: not a YAML file ({type(e).__name__})") from None
+        if not isinstance(cfg, dict) or not isinstance(cfg.get("cameras"), list) or not cfg["cameras"]:
             raise ValueError(f"{path}: not an OmniMVS config (no 'cameras' list)")
         cams, poses = [], []
         for i, cam in enumerate(cfg["cameras"]):
+            where = f"{path}: camera {i}"
+            if not isinstance(cam, dict):
+                raise ValueError(f"{where}: expected a mapping of camera fields, got {type(cam).__name__}")
             model = str(cam.get("model", "ocam")).lower()
             if model != "ocam":
-                raise ValueError(f"{path}: camera {i}: model {model!r} is not supported (expected 'ocam')")
-            where = f"{path}: camera {i}"
-            cams.append(OCamModel(
-                inv_poly=_counted(cam["inv_poly"], f"{where} inv_poly"),
-                poly=_counted(cam["poly"], f"{where} poly"),
-                center=cam["center"], affine=cam.get("affine", [1.0, 0.0, 0.0]),
-                image_size=cam["image_size"], max_fov=float(cam.get("max_fov", 220.0)),
-            ))
-            poses.append([float(v) for v in cam["pose"]])
+                raise ValueError(f"{where}: model {model!r} is not supported (expected 'ocam')")
+            missing = [k for k in ("poly", "inv_poly", "center", "image_size", "pose") if k not in cam]
+            if missing:
+                raise ValueError(f"{where}: missing {', '.join(missing)} (an OmniMVS camera needs poly, inv_poly, "
+                                 "center, image_size and pose)")
+            try:
+                pose = [float(v) for v in cam["pose"]]
+                if len(pose) != 6:
+                    raise ValueError(f"expected 6 values [rx, ry, rz, tx, ty, tz], got {len(pose)}")
+                cams.append(OCamModel(
+                    inv_poly=_counted(cam["inv_poly"], "inv_poly"), poly=_counted(cam["poly"], "poly"),
+                    center=[float(v) for v in cam["center"]],
+                    affine=[float(v) for v in cam.get("affine", [1.0, 0.0, 0.0])],
+                    image_size=[int(v) for v in cam["image_size"]], max_fov=float(cam.get("max_fov", 220.0)),
+                ))
+            except (TypeError, ValueError) as e:
+                field = "pose" if "6 values" in str(e) else None
+                raise ValueError(f"{where}: {field + ': ' if field else ''}{e}") from None
+            poses.append(pose)
         min_depth = (cfg.get("config") or {}).get("omnimvs_sweep_min_depth")
         rig = cls(cams, poses, min_depth=float(min_depth) if min_depth is not None else None)
         rig.config_path = path

@@ -102,9 +102,16 @@ def save_checkpoint(path, net: torch.nn.Module, optimizer: torch.optim.Optimizer
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
+    if os.path.isdir(path):
+        raise IsADirectoryError(f"{path}: is a folder, cannot write a checkpoint there")
     tmp = f"{path}.tmp{os.getpid()}"
-    torch.save(ckpt, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(ckpt, tmp)
+        os.replace(tmp, path)
+    except BaseException:  # a full disk, a folder in the way, an interrupt: leave no partial file
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
     return path
 
 
@@ -113,7 +120,18 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: checkpoint not found")
-    ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    import pickle
+    import warnings
+
+    try:
+        with warnings.catch_warnings():  # torch's warning about a foreign pickle protocol
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ValueError(f"{path}: not a fastsweep checkpoint (a pickle of objects other than tensors and plain "
+                         "containers)") from None
+    except Exception:  # noqa: BLE001 - truncated, text, anything torch.load cannot read: one answer
+        raise ValueError(f"{path}: not a fastsweep checkpoint (truncated, or not a file written by torch.save)") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise ValueError(f"{path}: not a fastsweep checkpoint (format {got!r}, expected {FORMAT!r})")

@@ -24,7 +24,9 @@ COMMANDS = {
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    from .commands.args import ArgumentParser
+
+    ap = ArgumentParser(
         prog="fastsweep",
         description="Fast spherical-sweep ops for wide-baseline omnidirectional stereo, and the paper's network.",
         epilog="`fastsweep <command> --help` lists a command's options.")

@@ -1,0 +1,145 @@
+"""Bad input to the four commands: one line on stderr naming the argument or file, a non-zero
+exit, and no work done first (the entry points of the work are replaced by tripwires)."""
+
+import json
+import pathlib
+
+import pytest
+import torch
+
+from fastsweep.cli import main
+
+SAMPLES = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "data" / "omnimvs_samples"
+
+
+@pytest.fixture
+def tripwires(monkeypatch):
+    """Any of these running means the command started working before it checked its input."""
+    import fastsweep.classical
+    import fastsweep.evaluate
+    import fastsweep.inference
+    import fastsweep.synthetic
+    import fastsweep.train.loop
+
+    def trip(*a, **k):
+        raise AssertionError("work started before the input was checked")
+
+    for mod, name in ((fastsweep.classical, "classical_sweep"), (fastsweep.evaluate, "evaluate"),
+                      (fastsweep.inference, "predict_frame"), (fastsweep.synthetic, "make_frame"),
+                      (fastsweep.synthetic, "render"), (fastsweep.train.loop, "Run")):
+        monkeypatch.setattr(mod, name, trip)
+
+
+def _files(tmp_path):
+    folder = tmp_path / "capture_without_config"
+    folder.mkdir()
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint\n")
+    run = tmp_path / "old_run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text(json.dumps({"kind": "train", "step": 1, "loss": 1.0}) + "\n")
+    return {"DIR": str(folder), "TEXT": str(text), "RUN": str(run), "MISSING": str(tmp_path / "missing"),
+            "SUNNY": str(SAMPLES / "sunny_single"), "OUT": str(tmp_path / "out")}
+
+
+NO_CUDA = not torch.cuda.is_available()
+
+# (argv, what the one line must say); placeholders from _files
+CASES = [
+    (["demo", "--data", "MISSING"], "missing: no such file or folder"),
+    (["demo", "--data", "DIR"], "has no config.yaml"),
+    (["demo", "--size", "0x0"], "--size: expected a positive width and height"),
+    (["demo", "--size", "320"], "--size: expected WxH"),
+    (["demo", "--num-indices", "0"], "--num-indices: expected a positive integer"),
+    (["demo", "--num-indices", "1"], "--num-indices: expected at least 2"),
+    (["demo", "--scale", "0"], "--scale: expected a positive number"),
+    (["demo", "--scale", "-1"], "--scale: expected a positive number"),
+    (["demo", "--model", "no_such_model"], "no shipped model 'no_such_model'"),
+    (["demo", "--model", "TEXT"], "notes.txt: not a fastsweep checkpoint"),
+    (["demo", "--out", "TEXT"], "--out: "),
+    (["predict"], "the following arguments are required: --data"),
+    (["predict", "--data", "MISSING"], "--data: "),
+    (["predict", "--data", "DIR"], "has no config.yaml"),
+    (["predict", "TEXT", "--data", "SUNNY"], "notes.txt: not a fastsweep checkpoint"),
+    (["predict", "--data", "SUNNY", "--max-depth", "0"], "--max-depth: expected a positive number"),
+    (["predict", "--data", "SUNNY", "--min-confidence", "2"], "--min-confidence: expected a number in [0, 1]"),
+    (["predict", "--data", "SUNNY", "--frames", "x"], "--frames: expected frame numbers"),
+    (["predict", "--data", "SUNNY", "--image-scale", "0"], "--image-scale: expected a positive number"),
+    (["predict", "--data", "SUNNY", "--min-depth", "-1"], "--min-depth: expected a positive number"),
+    (["predict", "--data", "SUNNY", "--out", "TEXT"], "--out: "),
+    (["eval", "--synthetic", "0"], "--synthetic: expected a positive integer"),
+    (["eval", "--batch-size", "0"], "--batch-size: expected a positive integer"),
+    (["eval", "--frames", "0"], "--frames: expected a positive integer"),
+    (["eval", "--data", "MISSING"], "--data: "),
+    (["eval", "--data", "SUNNY"], "ground-truth folder not found"),
+    (["eval", "--out", "DIR"], "--out: "),
+    (["eval", "TEXT"], "notes.txt: not a fastsweep checkpoint"),
+    (["eval", "--synthetic", "2", "--data", "SUNNY"], "not allowed with argument"),
+    (["train", "--lr", "nan"], "--lr: expected a positive number"),
+    (["train", "--lr", "0"], "--lr: expected a positive number"),
+    (["train", "--log-every", "0"], "--log-every: expected a positive integer"),
+    (["train", "--scene-pool", "0"], "--scene-pool: expected a positive integer"),
+    (["train", "--image-scale", "0"], "--image-scale: expected a positive number"),
+    (["train", "--momentum", "1", "--out", "OUT"], "momentum: expected a number in [0, 1)"),
+    (["train", "--size", "10"], "--size: expected WxH"),
+    (["train", "--out", "RUN"], "already holds a training run"),
+    (["train", "--out", "OUT", "--resume", "MISSING"], "missing: checkpoint to resume from not found"),
+    (["train", "--out", "OUT", "--resume", "TEXT"], "notes.txt: not a fastsweep checkpoint"),
+    (["train", "--out", "OUT", "--data", "MISSING"], "missing: dataset folder not found"),
+    (["train", "--out", "OUT", "--rig", "MISSING"], "missing: rig config not found"),
+    (["train", "--out", "OUT", "--data", "SUNNY", "--image-scale", "0.5"], "image_scale: not supported with data"),
+    (["bogus"], "unknown command 'bogus'"),
+]
+if NO_CUDA:
+    CASES += [([cmd, "--device", "cuda"] + extra, "--device: 'cuda': this PyTorch build has no CUDA device")
+              for cmd, extra in (("demo", []), ("predict", ["--data", "SUNNY"]), ("eval", []), ("train", []))]
+
+
+@pytest.mark.parametrize("argv, says", CASES, ids=[" ".join(c[0])[:60] for c in CASES])
+def test_bad_input_is_one_line_and_a_nonzero_exit_before_any_work(argv, says, tmp_path, capsys, tripwires):
+    files = _files(tmp_path)
+    if any(a == "SUNNY" for a in argv) and not SAMPLES.exists():
+        pytest.skip("real sample sunny_single not available (../shared absent)")
+    argv = [files.get(a, a) for a in argv]
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's own exit for usage errors
+        rc = e.code
+    assert rc not in (0, None), f"{argv} exited 0"
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, f"{argv}: expected one line, got {err}"
+    assert says in err[0], f"{argv}: {err[0]!r} does not say {says!r}"
+    assert "Traceback" not in err[0]
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir()), "wrote output"
+
+
+def test_unexpected_errors_are_one_line_too(monkeypatch, capsys):
+    import fastsweep.commands.eval as ev
+
+    def broken(args):
+        raise RuntimeError("something deep\nwith a second line")
+
+    monkeypatch.setattr(ev, "evaluate_command", broken)
+    assert main(["eval"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["fastsweep eval: RuntimeError: something deep (set FASTSWEEP_TRACEBACK=1 for the traceback)"]
+
+
+def test_every_option_has_help_and_no_doubled_default():
+    import argparse
+    import importlib
+
+    from fastsweep.cli import COMMANDS
+
+    for name, (module, _) in COMMANDS.items():
+        parser = importlib.import_module(module).build_parser()
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            assert action.help, f"{name} {action.option_strings or action.dest}: no help text"
+            h = (parser._get_formatter()._get_help_string(action) or "").replace("%(default)s", "X")
+            assert h.count("default") <= 1, f"{name} {action.option_strings}: {h!r}"
+    # --size shows its default as the user types it (W x H)
+    from fastsweep.commands import train
+
+    assert "(default: 640x160)" in " ".join(train.build_parser().format_help().split())
