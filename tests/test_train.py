@@ -235,3 +235,67 @@ def test_ddp_two_processes_equal_one_process_on_the_combined_batch(tmp_path):
     assert abs(float(sum(per_rank) / 2 - parts["conf"])) > 1e-4
     ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
     assert ckpt["step"] == 2 and ckpt["extra"]["world_size"] == 2
+
+
+# ---- runs are never lost or silently changed (issue 16) -----------------------------------------
+
+def test_resumed_log_equals_the_uninterrupted_one_with_partial_windows(tmp_path):
+    # log_every 3, stopped at step 4 (inside a window) and resumed to 7: the log rows (and their
+    # averages) must be those of one run of 7 steps — no extra row at 4, no window of one step
+    common = dict(batch_size=1, loss="conf", val_scenes=1, val_every=3, ckpt_every=0, log_every=3, **TINY)
+    full = train(TrainConfig(out=str(tmp_path / "full"), steps=7, **common))
+    train(TrainConfig(out=str(tmp_path / "part"), steps=4, **common))
+    resumed = train(TrainConfig(out=str(tmp_path / "part"), steps=7, resume="auto", **common))
+
+    def rows(path):
+        keep = ("kind", "step", "loss", "conf", "mae", "rms", "auc_conf")
+        return [{k: r[k] for k in keep if k in r} for r in map(json.loads, open(path / "metrics.jsonl"))]
+
+    assert rows(tmp_path / "part") == rows(tmp_path / "full")
+    steps = [(r["kind"], r["step"]) for r in rows(tmp_path / "full")]
+    assert steps == [("val", 0), ("train", 3), ("val", 3), ("train", 6), ("val", 6), ("train", 7), ("val", 7)]
+    assert resumed["last_val"] == full["last_val"]
+
+
+def test_resume_refuses_a_model_file_and_a_fresh_run_refuses_an_old_folder(tmp_path):
+    common = dict(batch_size=1, loss="conf", val_scenes=0, ckpt_every=0, log_every=1, **TINY)
+    train(TrainConfig(out=str(tmp_path), steps=1, **common))
+    before = {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()}
+    with pytest.raises(ValueError, match="model.pt: no optimiser state"):
+        train(TrainConfig(out=str(tmp_path), steps=2, resume=str(tmp_path / "model.pt"), **common))
+    with pytest.raises(FileExistsError, match="already holds a training run"):
+        train(TrainConfig(out=str(tmp_path), steps=2, **common))
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.iterdir()} == before  # nothing rewritten
+
+
+def test_a_failing_final_validation_loses_no_weights(tmp_path, monkeypatch):
+    import fastsweep.train.loop as loop
+
+    def broken(*a, **k):
+        raise RuntimeError("validation broke")
+
+    monkeypatch.setattr(loop, "validate", broken)
+    with pytest.raises(RuntimeError, match="validation broke"):
+        train(TrainConfig(out=str(tmp_path), steps=2, batch_size=1, loss="conf", val_scenes=1, val_every=0,
+                          ckpt_every=0, log_every=1, **TINY))
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2
+    assert load_checkpoint(tmp_path / "model.pt")["step"] == 2
+
+
+def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_path, monkeypatch):
+    import fastsweep.train.loop as loop
+
+    real = loop.train_step
+
+    def poisoned(net, optimizer, batch, cfg, dist=None):
+        parts = real(net, optimizer, batch, cfg, dist)
+        if optimizer.state and len(optimizer.state) and getattr(poisoned, "n", 0) >= 2:
+            parts = {k: v * float("nan") for k, v in parts.items()}
+        poisoned.n = getattr(poisoned, "n", 0) + 1
+        return parts
+
+    monkeypatch.setattr(loop, "train_step", poisoned)
+    with pytest.raises(FloatingPointError, match="up to 3"):
+        train(TrainConfig(out=str(tmp_path), steps=4, batch_size=1, loss="conf", val_scenes=0, ckpt_every=2,
+                          log_every=1, **TINY))
+    assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # the last good one, not overwritten
