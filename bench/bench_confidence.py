@@ -4,14 +4,18 @@ Times the Triton op, the eager reference and ``torch.compile`` of the reference,
 forward+backward, over B 1–8 and D 48–192 at the paper's 160×640 output; reports effective GB/s
 against the copy bandwidth measured in the same run and the peak memory of forward+backward.
 
-Bytes the op must move (the floor, from the launchers): forward reads V once and writes six
-float32 maps (24 B per pixel); backward reads V once more, writes dV, and reads eight float32
-maps (d̂, v̂, ĉ, ℓ and four incoming gradients: 32 B per pixel). Where V fits in L2 (``V_in_L2``)
-the backward's second read of V may come from L2: that row's "% of copy" is L2-assisted.
+Bytes the op must move (the floor, from the launchers): forward reads V once and writes seven
+float32 maps (the six outputs and ℓ_lo, ℓ's rounding error: 28 B per pixel); backward reads V
+once more, writes dV, and reads nine float32 maps (d̂, ĥ, ĉ, ℓ, ℓ_lo and four incoming
+gradients: 36 B per pixel). Until issue 16 the forward wrote six maps (24 B) and the backward
+read eight (d̂, v̂, ĉ, ℓ + gradients, 32 B): the timings of bench/RESULTS.md runs 5–6 are for
+those. Where V fits in L2 (``V_in_L2``) the backward's second read of V may come from L2: that
+row's "% of copy" is L2-assisted.
 
 The GPU section (``gpu_section``) first checks correctness per element (fastsweep.testing's
-rule) on fresh random data in three dtypes, then runs issue 12's adversarial cases with every
-candidate tile of both kernels forced, then times.
+rule) on fresh random data in three dtypes — ordinary and extreme pixels, and logits with a
+common offset of 1e2–1e6 (issue 16: the backward must not lose precision to the offset) — then
+runs issue 12's adversarial cases with every candidate tile of both kernels forced, then times.
 """
 
 from __future__ import annotations
@@ -39,12 +43,19 @@ def _grads(out):
     return [out.index, out.expectation, out.confidence, out.entropy]
 
 
+# common offsets of the logits per dtype: float16 stops at 65504, bfloat16's 8 bits leave little
+# of randn·4 beside 1e4
+OFFSETS = {torch.float32: (1e2, 1e4, 1e6), torch.float16: (1e2, 1e4), torch.bfloat16: (1e2,)}
+
+
 def _fresh_V(shape, dtype, g, kind, device="cuda"):
-    """Fresh random responses: "ordinary" (the network's scale, −inf hypotheses) or "extreme"
+    """Fresh random responses: "ordinary" (the network's scale, −inf hypotheses), "extreme"
     (pixels of their own: flat 1e4 maxima, a 1e4 spike, a 1e4 offset, all-masked pixels), so that
-    the per-element rule stays sharp at the ordinary ones."""
+    the per-element rule stays sharp at the ordinary ones, or "offset <c>" (ordinary + c)."""
     V = torch.randn(shape, device=device, generator=g) * 4
     V[:, ::7, ::5] = -math.inf
+    if kind.startswith("offset"):
+        V = V.double() + float(kind.split()[1])
     if kind == "extreme":
         V[0, :, 0, :3] = 1e4
         V[0, shape[1] // 2, 1, :3] = 1e4
@@ -53,30 +64,34 @@ def _fresh_V(shape, dtype, g, kind, device="cuda"):
     return V.to(dtype)
 
 
+def _autograd_dV(V, gs, lambda_v=0.5):
+    """dV by autograd through the pure-PyTorch reference in V's dtype (a peer of the op's own
+    backward formula)."""
+    x = V.detach().clone().requires_grad_()
+    return torch.autograd.grad(_grads(fs.reference.softargmax_confidence(x, lambda_v)), x, gs)[0]
+
+
 def check_correctness(shape=(2, 96, 40, 160), seed=None, device="cuda") -> list[dict]:
     """The public op (tuned tiles) against the references on fresh random data, per element, in
-    three dtypes: the six outputs, dV end to end (autograd through the op; judged at the
-    magnitudes its float32 saved maps carry) and dV given the float64 maps (strict)."""
+    three dtypes: the six outputs, dV end to end (autograd through the op against autograd
+    through the float32 and float64 references, judged per element at the magnitudes dV and its
+    float32 saved maps are made from: fastsweep.testing.confidence_dV_scale) and dV given the
+    float64 maps (strict). Kinds: ordinary, extreme pixels, and common offsets (OFFSETS)."""
     g = torch.Generator(device=device)
     seed = _fresh_seed() if seed is None else seed
     g.manual_seed(seed)
     rows = []
     B, D, h, w = shape
     for dtype in (torch.float32, torch.float16, torch.bfloat16):
-        for kind in ("ordinary", "extreme"):
+        for kind in ("ordinary", "extreme", *(f"offset {c:g}" for c in OFFSETS[dtype])):
             V = _fresh_V(shape, dtype, g, kind, device)
             Vr = V.detach().requires_grad_()
             out = fs.softargmax_confidence(Vr, 0.5)
             gs = [torch.randn(B, h, w, device=device, generator=g) for _ in range(4)]
             (dV,) = torch.autograd.grad(_grads(out), Vr, gs)
             reps = testing.confidence_forward_reports(out, V, 0.5)
-            ref = fs.reference.softargmax_confidence(V, 0.5)
-            ref64 = fs.reference.softargmax_confidence(V.double(), 0.5)
-            dref = fs.reference.softargmax_confidence_backward(V, *_saved(ref), *gs, 0.5)
-            d64 = fs.reference.softargmax_confidence_backward(V.double(), *_saved(ref64), *[x.double() for x in gs],
-                                                              0.5)
-            reps["dV"] = testing.tolerance_report(dV, dref, d64, dims=(1,),
-                                                  scale=testing.confidence_dV_scale(V, ref64, gs, 0.5))
+            reps["dV"] = testing.tolerance_report(dV, _autograd_dV(V, gs), _autograd_dV(V.double(), gs),
+                                                  scale=testing.confidence_dV_scale(V, gs, 0.5))
             reps["dV_given_maps"] = testing.confidence_check(V, 0.5, seed=seed)["dV"]
             rows.append(_report_row({"dtype": str(dtype).replace("torch.", ""), "kind": kind, "shape": str(shape),
                                      "seed": seed}, reps))
@@ -87,10 +102,6 @@ def check_correctness(shape=(2, 96, 40, 160), seed=None, device="cuda") -> list[
 def _fresh_seed() -> int:
     # from the OS: the global RNG may have been seeded by whatever ran before
     return int.from_bytes(os.urandom(4), "little") >> 1
-
-
-def _saved(o):
-    return o.index, o.expectation, o.confidence, o.logsumexp
 
 
 def _report_row(row: dict, reps: dict) -> dict:
@@ -149,8 +160,8 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
         gs = [torch.randn(B, H, W, device="cuda") for _ in range(4)]
         elem = Vs[0].element_size()
         pixels = B * H * W
-        fwd_bytes = pixels * (D * elem + 6 * 4)
-        bwd_bytes = pixels * (2 * D * elem + 8 * 4)
+        fwd_bytes = pixels * (D * elem + 7 * 4)  # the six outputs and ℓ_lo
+        bwd_bytes = pixels * (2 * D * elem + 9 * 4)  # d̂, ĥ, ĉ, ℓ, ℓ_lo and four gradients
         # "triton" is the public function (eager calls take its thin autograd.Function path);
         # "op" is the same kernels through the registered torch.library op, as torch.compile sees it
         variants = {"triton": fs.softargmax_confidence, "op": _registered_op,
@@ -245,7 +256,8 @@ print("sanitize run done")
 """
 
 # bench/RESULTS.md runs 5–6 on the H100 (GPU time from CUDA-graph replays, ms): the timings a
-# change to the kernels must not make worse
+# change to the kernels must not make worse (issue 16 added 4 B per pixel to each pass, ~1 % of
+# the forward's bytes at D = 96, and one addition per element to the backward loop)
 BASELINE_GRAPH_MS = {(1, 96): {"fwd": 0.0186, "fb": 0.0480}, (4, 96): {"fwd": 0.0630, "fb": 0.1753}}
 
 

@@ -38,9 +38,9 @@ class _AllocOnly(torch.autograd.Function):
     @staticmethod
     def forward(ctx, V, lambda_v):
         B, _, H, W = V.shape
-        outs = [torch.empty((B, H, W), device=V.device) for _ in range(6)]
-        ctx.save_for_backward(V, *outs[:3], outs[5])
-        ctx.mark_non_differentiable(outs[4], outs[5])
+        outs = [torch.empty((B, H, W), device=V.device) for _ in range(7)]  # as the op: six and ℓ_lo
+        ctx.save_for_backward(V, outs[0], outs[3], outs[2], outs[5], outs[6])
+        ctx.mark_non_differentiable(outs[4], outs[5], outs[6])
         ctx.set_materialize_grads(False)
         return tuple(outs)
 

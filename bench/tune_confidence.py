@@ -33,11 +33,11 @@ def tiles():
 def sweep(B: int, D: int, bw: float) -> list[dict]:
     HW = H * W
     Vs = [torch.randn(B, D, H, W, device="cuda") * 3 for _ in range(3)]  # rotated: no L2 reuse
-    outs = [torch.empty(B, H, W, device="cuda") for _ in range(6)]
-    per_pixel = [torch.rand(B, H, W, device="cuda") for _ in range(8)]  # d̂, v̂, ĉ, ℓ, then 4 grads
+    outs = [torch.empty(B, H, W, device="cuda") for _ in range(7)]  # six outputs and ℓ_lo
+    per_pixel = [torch.rand(B, H, W, device="cuda") for _ in range(9)]  # d̂, ĥ, ĉ, ℓ, ℓ_lo, then 4 grads
     dV = torch.empty_like(Vs[0])
-    fwd_bytes = B * HW * (D * 4 + 24)
-    bwd_bytes = B * HW * (2 * D * 4 + 32)
+    fwd_bytes = B * HW * (D * 4 + 28)
+    bwd_bytes = B * HW * (2 * D * 4 + 36)
     rows = []
     for bp, bd, nw in tiles():
         grid = K._grid(HW, B)(dict(BLOCK_P=bp))  # the batch folded into x, as the launchers do

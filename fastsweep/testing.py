@@ -15,8 +15,8 @@ from typing import Optional, Sequence
 import torch
 
 __all__ = ["max_err", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases", "confidence_check",
-           "masked_prefixes",
-           "confidence_forward_reports", "confidence_dV_scale"]
+           "masked_prefixes", "confidence_forward_reports", "confidence_scales", "confidence_dV_scale",
+           "confidence_saved_maps"]
 
 # 32 float32 units of the element's scale: a float32 kernel's chunked online sums differ from the
 # reference's reduction order by up to 13 units (measured under the interpreter, whose tl.sum adds
@@ -205,25 +205,105 @@ def confidence_cases(D: int, blocks: Sequence[int], dtype=torch.float32, device=
             for k, v in cases.items()}
 
 
+def confidence_scales(V: torch.Tensor, lambda_v: float = 0.5) -> dict:
+    """The magnitudes softargmax_confidence's outputs are made from, float64 ``(B, H, W)`` per
+    pixel (in float32 units: :func:`tolerance_check` multiplies by ``rel_floor``), keyed by output
+    name, plus ``"log_s"``, the float64 ``"P"``, ``"z"`` = V − m and ``"dev"`` = V − v̂ (both 0
+    where P = 0) ``(B, D, H, W)`` and the float64 reference's ``"out"``.
+
+    A float32 computation from V must round each shifted logit ``z_d = V_d − m`` (to ``|z_d|``)
+    and each ``e^{z_d}`` (to itself): P_d is known to ``r_d = |z_d| + 1`` units. Each output's
+    scale is its first-order response to those roundings, ``Σ_d |∂o/∂V_d|·r_d``, plus the
+    size of the terms it sums:
+
+    * ``log s`` (s = Σ e^z >= 1, rounded to s): ``1 + Σ P_d·r_d``;
+    * d̂ = Σ d·P_d: ``d̂ + Σ P_d·|d − d̂|·r_d``;
+    * v̂ = m + Σ z_d·P_d: ``|m| + Σ P_d·|z_d| + Σ P_d·|1 + V_d − v̂|·r_d`` (the one output, with ℓ,
+      that carries the logits' offset);
+    * ĉ = σ(λ·v̂): ``ĉ + λ·ĉ(1 − ĉ)·scale(v̂)``;
+    * ĥ = log s − Σ z_d·P_d: ``scale(log s) + Σ P_d·|z_d| + Σ P_d·|V_d − v̂|·r_d`` — no
+      cancellation (both terms >= 0), but log s of an s rounded near 1 is known to one unit
+      absolutely: a peaked pixel's ĥ of 1e-9 is no better than 1e-7 in float32;
+    * ℓ = m + log s: ``|ℓ| + |m| + scale(log s)``;
+    * p̂ = P at d̂, P_i = e^{z_i}/s: ``P_i·(r_i + scale(log s))`` interpolated at the float64 d̂,
+      plus the slope ``|P_⌈d̂⌉ − P_⌊d̂⌋|·scale(d̂)``: a p̂ taken at a float32 d̂ moves with it
+      (:func:`confidence_forward_reports` judges p̂ at the output's own d̂, without the slope).
+    """
+    from fastsweep import reference
+
+    X = V.detach().double()
+    out = reference.softargmax_confidence(X, lambda_v)
+    P = reference.confidence.probabilities(X)
+    live = P > 0  # false where masked, underflowed, or the pixel has no distribution (NaN)
+    m = X.amax(1)
+    z = torch.where(live, X - m[:, None], torch.zeros_like(X))
+    Pl = torch.where(live, P, torch.zeros_like(P))
+    r = z.abs() + 1
+    D = X.shape[1]
+    d = torch.arange(D, dtype=X.dtype, device=X.device).view(1, D, 1, 1)
+    dev = torch.where(live, X - out.expectation[:, None], torch.zeros_like(X))
+    vz = (Pl * z.abs()).sum(1)
+    sc = {"log_s": 1 + (Pl * r).sum(1)}
+    sc["index"] = out.index.abs() + (Pl * (d - out.index[:, None]).abs() * r).sum(1)
+    sc["expectation"] = m.abs() + vz + (Pl * (1 + dev).abs() * r).sum(1)
+    c = out.confidence
+    sc["confidence"] = c + lambda_v * c * (1 - c) * sc["expectation"]
+    sc["entropy"] = sc["log_s"] + vz + (Pl * dev.abs() * r).sum(1)
+    sc["logsumexp"] = out.logsumexp.abs() + m.abs() + sc["log_s"]
+    sc["prob_at_index"] = (_prob_scale(Pl, z, sc["log_s"], out.index)
+                           + _prob_slope(Pl, out.index) * sc["index"])
+    sc = {k: torch.where(torch.isfinite(v), v, torch.zeros_like(v)) for k, v in sc.items()}
+    sc.update(P=Pl, z=z, dev=dev, out=out)
+    return sc
+
+
+def _prob_scale(P, z, log_s_scale, index):
+    """P_i's magnitudes ``P_i·(|z_i| + 1 + scale(log s))`` ``(B, D, H, W)``, interpolated at
+    ``index`` ``(B, H, W)`` as p̂ is."""
+    from fastsweep.reference.confidence import prob_at
+
+    return prob_at(P * (z.abs() + 1 + log_s_scale[:, None]), index)
+
+
+def _prob_slope(P, index):
+    """|P_⌈d̂⌉ − P_⌊d̂⌋| ``(B, H, W)``: how far p̂ moves per unit of d̂."""
+    D = P.shape[1]
+    d = torch.nan_to_num(index, nan=0.0).clamp(0, D - 1)
+    i0 = torch.floor(d).long()
+    i1 = (i0 + 1).clamp(max=D - 1)
+    return (P.gather(1, i1[:, None]) - P.gather(1, i0[:, None]))[:, 0].abs()
+
+
 def confidence_forward_reports(out, V: torch.Tensor, lambda_v: float = 0.5) -> dict:
     """``{output name: tolerance_report}`` of the six forward outputs ``out`` (kernel's, or the
-    public op's) against the float32 and float64 references of V.
+    public op's; a seventh, ℓ_lo, is ignored) against the float32 and float64 references of V,
+    each at its scale (:func:`confidence_scales`).
 
     ``prob_at_index`` is judged as P at the output's own d̂: p̂ moves with d̂ at the slope
     ``P_⌈d̂⌉ − P_⌊d̂⌋`` (up to 1), which would charge d̂'s rounding, judged already, to p̂ as
-    well (2.5 ulp of d̂ = 17.9 is 3.6e-6 of p̂ = 0.69, five times the reference's own error).
+    well (2.5 ulp of d̂ = 17.9 is 3.6e-6 of p̂ = 0.69, five times the reference's own error). Its
+    scale is that of P_i = e^{z_i}/s interpolated: ``P_i·(|z_i| + 1 + scale(log s))``.
     """
     from fastsweep import reference
     from fastsweep.reference.confidence import prob_at
 
     ref = reference.softargmax_confidence(V, lambda_v)
-    ref64 = reference.softargmax_confidence(V.double(), lambda_v)
-    reps = {n: tolerance_report(a, r, r64) for n, a, r, r64 in zip(CONFIDENCE_NAMES, out, ref, ref64)}
+    sc = confidence_scales(V, lambda_v)
+    ref64 = sc["out"]
+    reps = {n: tolerance_report(a, r, r64, scale=sc.get(n)) for n, a, r, r64 in zip(CONFIDENCE_NAMES, out, ref, ref64)}
     idx = out[0].detach()
     # P from torch.softmax, a peer of the reference's own
     reps["prob_at_index"] = tolerance_report(out[4], prob_at(torch.softmax(V.float(), 1), idx),
-                                             prob_at(torch.softmax(V.double(), 1), idx.double()))
+                                             prob_at(torch.softmax(V.double(), 1), idx.double()),
+                                             scale=_prob_scale(sc["P"], sc["z"], sc["log_s"], idx.double()))
     return reps
+
+
+def confidence_saved_maps(out) -> list:
+    """The backward's saved maps d̂, ĥ, ĉ, ℓ, ℓ_lo from the outputs of a forward (the op's seven,
+    or a :class:`SoftArgmaxOutput`, whose ℓ is taken as exact: ℓ_lo = 0)."""
+    lse_lo = out[6] if len(out) > 6 else torch.zeros_like(out[5])
+    return [out[0], out[3], out[2], out[5], lse_lo]
 
 
 def confidence_check(V: torch.Tensor, lambda_v: float = 0.5, seed: int = 0) -> dict:
@@ -231,8 +311,9 @@ def confidence_check(V: torch.Tensor, lambda_v: float = 0.5, seed: int = 0) -> d
     ``{output name: tolerance_report}`` for the six outputs and ``dV``.
 
     The backward is judged given one set of saved maps (the float64 reference's, rounded to
-    float32) for all three, so that only its own arithmetic counts: with each forward's own ℓ, a
-    1-ulp difference of ℓ at |V| = 1e4 is already a 1e-3 relative difference of every P_k.
+    float32, ℓ as the pair ℓ + ℓ_lo) for all three, so that only its own arithmetic counts: with
+    each forward's own maps, a 1-ulp difference of ℓ at |V| = 1e4 is already a 1e-3 relative
+    difference of every P_k. Judged per element at :func:`confidence_dV_scale` (given_maps).
     Run it under ``Tuned.forcing`` to check one tile.
     """
     from fastsweep import reference
@@ -244,37 +325,58 @@ def confidence_check(V: torch.Tensor, lambda_v: float = 0.5, seed: int = 0) -> d
     ref64 = reference.softargmax_confidence(V.double(), lambda_v)
     gen = torch.Generator().manual_seed(seed)
     gs = [torch.randn(B, H, W, generator=gen).to(V.device) for _ in range(4)]
-    saved = [t.float() for t in (ref64.index, ref64.expectation, ref64.confidence, ref64.logsumexp)]
+    lse_hi = ref64.logsumexp.float()
+    lse_lo = torch.where(torch.isfinite(lse_hi), ref64.logsumexp - lse_hi.double(), 0.0).float()
+    saved = [ref64.index.float(), ref64.entropy.float(), ref64.confidence.float(), lse_hi, lse_lo]
     dV = K.softargmax_confidence_backward(V, *saved, *gs, lambda_v)
     d32 = reference.softargmax_confidence_backward(V, *saved, *gs, lambda_v)
     d64 = reference.softargmax_confidence_backward(V.double(), *[t.double() for t in saved],
                                                    *[g.double() for g in gs], lambda_v)
-    reps["dV"] = tolerance_report(dV, d32, d64, dims=(1,))
+    reps["dV"] = tolerance_report(dV, d32, d64, scale=confidence_dV_scale(V, gs, lambda_v, given_maps=True))
     return reps
 
 
-def confidence_dV_scale(V, out64, grads, lambda_v: float = 0.5) -> torch.Tensor:
-    """The magnitudes dV ``(B, D, H, W)`` is made from, for judging a backward that runs on its
-    own forward's float32 maps: one unit of rounding in the saved d̂, v̂, ĉ or ℓ moves
-    ``dV_k = P_k·[g_d(k − d̂) + g_v + (g_v − g_h)(V_k − v̂)]`` by
+def confidence_dV_scale(V, grads, lambda_v: float = 0.5, given_maps: bool = False) -> torch.Tensor:
+    """The magnitudes ``dV_k = P_k·w_k``, ``w_k = g_d(k − d̂) + g_v + a·(V_k − v̂)``, is made
+    from, per element ``(B, D, H, W)`` float64 (``a = g_v − g_h``, g_c folded into g_v as
+    ``λ·ĉ(1−ĉ)·g_c``). Every term carries its own P_k: a hypothesis far below the peak is judged
+    at its own size, not at its pixel's largest gradient.
 
-        P_k·|g_d|·max(d̂, 1) + P_k·|g_v − g_h|·max(|v̂|, 1) + |dV_k|·max(|ℓ|, 1) + P_k·|∂g_v/∂ĉ|·|1 + V_k − v̂|
+    The backward's own arithmetic (the saved maps taken as exact): ``log P_k`` rounded to
+    ``|log P_k|`` and e^{log P_k} to itself, each sum and product to its operands::
 
-    units of float32. Use as ``tolerance_check(..., dims=(1,), scale=...)``. ``out64``: the
-    float64 reference's outputs; ``grads``: g_d, g_v, g_c, g_h ``(B, H, W)`` (None: zero).
+        P_k·[|g_d|·(k + d̂) + (|g_v| + |λĉ(1−ĉ)g_c| + |g_h|)·(1 + |V_k − v̂| + |log P_k|)]
+        + |dV_k|·(|log P_k| + 1)
+
+    and, unless ``given_maps`` (a backward run on its own forward's float32 maps), each map's
+    rounding (:func:`confidence_scales`) times dV_k's response to it::
+
+        + P_k·[|g_d|·scale(d̂) + |a|·scale(ĥ) + |λ(1−2ĉ)g_c|·|1 + V_k − v̂|·scale(ĉ)]
+        + |dV_k|·scale(log s)
+
+    (ℓ enters as ℓ + ℓ_lo, known to log s's rounding; the offset m is exact.) Use as
+    ``tolerance_check(..., scale=...)``; ``grads``: g_d, g_v, g_c, g_h ``(B, H, W)`` (None: zero).
     """
-    from fastsweep import reference
-
-    X = V.double()
-    P = torch.softmax(X, 1)
-    z = torch.zeros_like(out64.index)
-    gd, gv, gc, gh = (z if g is None else g.double()[:, None] for g in grads)
-    gd, gv, gc, gh = (g if g.ndim == 4 else g[:, None] for g in (gd, gv, gc, gh))
-    index, vhat, c, lse = (t.double()[:, None] for t in (out64.index, out64.expectation, out64.confidence,
-                                                         out64.logsumexp))
-    dev = torch.where(P > 0, X - vhat, torch.zeros_like(X))
-    gv_eff = gv + lambda_v * c * (1 - c) * gc
-    dV = reference.softargmax_confidence_backward(X, *(t[:, 0] for t in (index, vhat, c, lse)),
-                                                  *[None if g is None else g.double() for g in grads], lambda_v)
-    return (P * gd.abs() * index.abs().clamp(min=1) + P * (gv_eff - gh).abs() * vhat.abs().clamp(min=1)
-            + dV.abs() * lse.abs().clamp(min=1) + P * (lambda_v * (1 - 2 * c) * gc).abs() * (1 + dev).abs())
+    sc = confidence_scales(V, lambda_v)
+    out64, P = sc["out"], sc["P"]
+    zero = torch.zeros_like(out64.index)
+    gd, gv, gc, gh = ((zero if g is None else g.detach().double().to(zero.device))[:, None] for g in grads)
+    index, c = out64.index[:, None], out64.confidence[:, None]
+    D = P.shape[1]
+    k = torch.arange(D, dtype=P.dtype, device=P.device).view(1, D, 1, 1)
+    live = P > 0
+    log_p = torch.where(live, torch.log(torch.where(live, P, torch.ones_like(P))), torch.zeros_like(P)).abs()
+    dev = sc["dev"]  # V_k − v̂, 0 where P_k = 0
+    fold = lambda_v * c * (1 - c) * gc
+    gv_eff = gv + fold
+    a = gv_eff - gh
+    w = gd * (k - index) + gv_eff + a * dev
+    dV = P * w
+    s = (P * (gd.abs() * (k + index) + (gv.abs() + fold.abs() + gh.abs()) * (1 + dev.abs() + log_p))
+         + dV.abs() * (log_p + 1))
+    if not given_maps:
+        sm = {n: sc[n][:, None] for n in ("index", "entropy", "confidence", "log_s")}
+        s = s + (P * (gd.abs() * sm["index"] + a.abs() * sm["entropy"]
+                      + (lambda_v * (1 - 2 * c) * gc).abs() * (1 + dev).abs() * sm["confidence"])
+                 + dV.abs() * sm["log_s"])
+    return torch.where(torch.isfinite(s), s, torch.zeros_like(s))

@@ -7,10 +7,17 @@ Keeping v̂ relative to m gives the entropy as ``log s − Σ(V−m)e^{V−m}/s`
 two large numbers. p̂ needs V at ⌊d̂⌋ and ⌈d̂⌉: two gathers per pixel after the pass, taken as
 ``exp((V − m) − log s)`` so that its error does not grow with |V|.
 
+The forward also writes ``ℓ_lo``, the rounding error of ``ℓ = m + log s`` (two-sum, four
+additions per pixel after the pass): ℓ alone is off by up to ulp(|V|)/2, which is ulp(c) for
+logits with a common offset c.
+
 Backward: one more pass, ``dV_k = P_k·[g_d(k − d̂) + g_v + (g_v − g_h)(V_k − v̂)]`` with
-``P_k = exp(V_k − ℓ)`` recomputed from the saved ℓ: P is never stored. ``V_k − v̂`` is formed
-before any product, so the error is relative to ``P_k·(V_k − v̂)``, not to ``|V|`` (a folded
-``c + a·V_k`` lost 1e-3 at |V| = 1e4 and overflowed to NaN at 3e38).
+``log P_k = (V_k − ℓ) − ℓ_lo`` recomputed from the saved ℓ, ℓ_lo (P is never stored) and
+``V_k − v̂ = log P_k + ĥ`` from the saved entropy: both are as exact as ``V_k − ℓ`` itself at
+any offset (the saved ℓ and v̂ alone, each off by ulp(c), made dV's error at c = 1e4 770 times
+the float32 autograd's). Differences are formed before any product, so the error is relative
+to ``P_k·(V_k − v̂)``, not to ``|V|`` (a folded ``c + a·V_k`` lost 1e-3 at |V| = 1e4 and
+overflowed to NaN at 3e38).
 
 All offsets are int64 (volumes past 2³¹ elements index correctly). The batch is folded into the
 grid's x axis (no 65535 limit). Conventions (reference/confidence.py): ``V = −inf`` is a masked
@@ -68,7 +75,7 @@ def _pixel_tile(HW, BLOCK_P: tl.constexpr):
 @triton.jit
 def _softargmax_fwd_kernel(
     V,  # *fp16/bf16/fp32: responses (B, D, H, W), any strides
-    IDX, EXP, CONF, ENT, PROB, LSE,  # *fp32: (B, H, W) contiguous outputs
+    IDX, EXP, CONF, ENT, PROB, LSE, LSE_LO,  # *fp32: (B, H, W) contiguous outputs
     D, HW, W,  # sizes
     s_b, s_d, s_h, s_w,  # V's strides (elements)
     lambda_v,  # confidence scale
@@ -109,6 +116,10 @@ def _softargmax_fwd_kernel(
     expectation = m + vrel
     log_s = tl.log(s)
     lse = m + log_s
+    # two-sum: lse + lse_lo = m + log_s exactly (0 where ℓ is ±inf or NaN: dV is NaN there anyway)
+    b_virtual = lse - m
+    lse_lo = (m - (lse - b_virtual)) + (log_s - b_virtual)
+    lse_lo = tl.where((lse_lo == lse_lo) & (tl.abs(lse) < float("inf")), lse_lo, 0.0)
     entropy = log_s - vrel
     confidence = tl.sigmoid(lambda_v * expectation)
 
@@ -132,13 +143,14 @@ def _softargmax_fwd_kernel(
     tl.store(ENT + out, entropy, mask=mask_p)
     tl.store(PROB + out, prob, mask=mask_p)
     tl.store(LSE + out, lse, mask=mask_p)
+    tl.store(LSE_LO + out, lse_lo, mask=mask_p)
 
 
 @triton.jit
 def _softargmax_bwd_kernel(
     V,  # *fp16/bf16/fp32: responses (B, D, H, W), any strides
     DV,  # *V.dtype: gradient (B, D, H, W), own strides
-    IDX, EXP, CONF, LSE,  # *fp32: saved d̂, v̂, ĉ, ℓ (B, H, W) contiguous
+    IDX, ENT, CONF, LSE, LSE_LO,  # *fp32: saved d̂, ĥ, ĉ, ℓ, ℓ_lo (B, H, W) contiguous
     GD, GV, GC, GH,  # *fp32: incoming g_d, g_v, g_c, g_h (B, H, W) contiguous; unread when HAS_* is off
     D, HW, W,
     s_b, s_d, s_h, s_w,
@@ -155,9 +167,14 @@ def _softargmax_bwd_kernel(
 ):
     b, offs_p, mask_p = _pixel_tile(HW, BLOCK_P)
     pix = b * HW + offs_p
-    index = tl.load(IDX + pix, mask=mask_p, other=0.0)
-    vhat = tl.load(EXP + pix, mask=mask_p, other=0.0)
     lse = tl.load(LSE + pix, mask=mask_p, other=0.0)
+    lse_lo = tl.load(LSE_LO + pix, mask=mask_p, other=0.0)
+    index = tl.zeros([BLOCK_P], tl.float32)
+    ent = tl.zeros([BLOCK_P], tl.float32)
+    if HAS_GD:  # d̂ only enters through g_d, ĥ only through g_v − g_h and g_v
+        index = tl.load(IDX + pix, mask=mask_p, other=0.0)
+    if HAS_GV or HAS_GC or HAS_GH:
+        ent = tl.load(ENT + pix, mask=mask_p, other=0.0)
     gd = tl.zeros([BLOCK_P], tl.float32)
     gv = tl.zeros([BLOCK_P], tl.float32)
     gh = tl.zeros([BLOCK_P], tl.float32)
@@ -179,10 +196,13 @@ def _softargmax_bwd_kernel(
         mask = (offs_d < D)[:, None] & mask_p[None, :]
         od = offs_d.to(tl.int64)[:, None]
         v = tl.load(v_base[None, :] + od * s_d, mask=mask, other=0.0).to(tl.float32)
-        p = tl.exp(v - lse[None, :])
+        # V_k − ℓ is exact near the maximum (Sterbenz) and rounded to its own size elsewhere;
+        # ℓ_lo then takes off ℓ's rounding: log P_k and V_k − v̂ = log P_k + ĥ carry no ulp(|V|)
+        log_p = (v - lse[None, :]) - lse_lo[None, :]
+        p = tl.exp(log_p)
         # differences first, then products: the error is relative to P_k·(V_k − v̂) and
         # P_k·(k − d̂), whatever |V| (no c + a·V_k cancelling two numbers of |V|'s size)
-        w = gv[None, :] + a[None, :] * (v - vhat[None, :])
+        w = gv[None, :] + a[None, :] * (log_p + ent[None, :])
         if HAS_GD:
             w += gd[None, :] * (offs_d.to(tl.float32)[:, None] - index[None, :])
         dv = p * w
@@ -232,16 +252,17 @@ def _check_kernel_input(V: torch.Tensor) -> None:
 
 
 def softargmax_confidence_forward(V: torch.Tensor, lambda_v: float):
-    """Launch the forward. V ``(B, D, H, W)`` fp16/bf16/fp32 -> six ``(B, H, W)`` float32:
-    index, expectation, confidence, entropy, prob_at_index, logsumexp.
+    """Launch the forward. V ``(B, D, H, W)`` fp16/bf16/fp32 -> seven ``(B, H, W)`` float32:
+    index, expectation, confidence, entropy, prob_at_index, logsumexp, and logsumexp_lo (ℓ's
+    rounding error, for the backward: ``logsumexp + logsumexp_lo = m + log s`` exactly).
 
     Traffic: reads V once (D·elem bytes per pixel, +2·elem for p̂'s gathers, mostly cache hits)
-    and writes 6·4 bytes per pixel.
+    and writes 7·4 bytes per pixel.
     """
     _check_kernel_input(V)
     B, D, H, W = V.shape
     HW = H * W
-    outs = [torch.empty((B, H, W), dtype=torch.float32, device=V.device) for _ in range(6)]
+    outs = [torch.empty((B, H, W), dtype=torch.float32, device=V.device) for _ in range(7)]
     if B == 0 or HW == 0:
         return tuple(outs)
     args = (V, *outs, D, HW, W, *V.stride(), float(lambda_v))
@@ -250,14 +271,15 @@ def softargmax_confidence_forward(V: torch.Tensor, lambda_v: float):
     return tuple(outs)
 
 
-def softargmax_confidence_backward(V, index, expectation, confidence, logsumexp, g_index, g_expectation,
+def softargmax_confidence_backward(V, index, entropy, confidence, logsumexp, logsumexp_lo, g_index, g_expectation,
                                    g_confidence, g_entropy, lambda_v: float):
-    """Launch the backward. V ``(B, D, H, W)``; saved d̂, v̂, ĉ, ℓ and the incoming gradients
-    ``(B, H, W)`` (any of the four gradients may be None: skipped, not read) -> dV
-    ``(B, D, H, W)`` in V's dtype. g_c is folded into g_v inside the kernel.
+    """Launch the backward. V ``(B, D, H, W)``; saved d̂, ĥ, ĉ, ℓ, ℓ_lo (the forward's outputs)
+    and the incoming gradients ``(B, H, W)`` (any of the four gradients may be None: skipped,
+    not read) -> dV ``(B, D, H, W)`` in V's dtype. g_c is folded into g_v inside the kernel.
 
-    Traffic: reads V once and writes dV once (2·D·elem bytes per pixel) plus 4·(3 + given
-    gradients, + ĉ with g_c) bytes per pixel.
+    Traffic: reads V once and writes dV once (2·D·elem bytes per pixel) plus 4·(2 + given
+    gradients, + d̂ with g_d, + ĥ with g_v/g_c/g_h, + ĉ with g_c) bytes per pixel (9 maps, 36 B,
+    with all four gradients).
     """
     _check_kernel_input(V)
     B, D, H, W = V.shape
@@ -274,10 +296,10 @@ def softargmax_confidence_backward(V, index, expectation, confidence, logsumexp,
             t = t.to(device=V.device, dtype=torch.float32).contiguous()
         return t
 
-    saved = [per_pixel(n, t) for n, t in (("index", index), ("expectation", expectation),
-                                          ("confidence", confidence), ("logsumexp", logsumexp))]
+    saved = [per_pixel(n, t) for n, t in (("index", index), ("entropy", entropy), ("confidence", confidence),
+                                          ("logsumexp", logsumexp), ("logsumexp_lo", logsumexp_lo))]
     if any(t is None for t in saved):
-        raise ValueError("index, expectation, confidence, logsumexp: the saved forward maps are required")
+        raise ValueError("index, entropy, confidence, logsumexp, logsumexp_lo: the saved forward maps are required")
     grads = [per_pixel(n, t) for n, t in (("g_index", g_index), ("g_expectation", g_expectation),
                                           ("g_confidence", g_confidence), ("g_entropy", g_entropy))]
     dV = torch.empty_like(V)

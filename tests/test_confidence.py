@@ -7,7 +7,7 @@ import torch
 import fastsweep as fs
 from conftest import max_err, requires_triton, tolerance_check
 from fastsweep.testing import (confidence_cases, confidence_check, confidence_dV_scale, confidence_forward_reports,
-                               masked_prefixes)
+                               confidence_saved_maps, masked_prefixes)
 from fastsweep.types import SoftArgmaxOutput
 
 NAMES = ("index", "expectation", "confidence", "entropy", "prob_at_index", "logsumexp")
@@ -104,6 +104,24 @@ def test_reference_is_shift_invariant(offset):
         assert (a - b).abs().max() <= 2 * ulp * (offset + 20), name
 
 
+@pytest.mark.parametrize("offset", [0.0, 1e2, 1e4, 1e6])
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
+def test_backward_is_shift_invariant(offset, backend, monkeypatch):
+    """Issue 16 item 3: logits V + c. The op's backward reused the saved float32 ℓ and v̂, each
+    off by ulp(c): at c = 1e4 its dV error was 770 times the float32 autograd's (0.12 against
+    3.8e-6 at 1e6). With ℓ_lo and ĥ saved it forms log P_k and V_k − v̂ without the offset, and
+    is judged per element at the same shift-invariant scale at every c, on both paths."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    V = (ordinary_V((2, 24, 3, 5), seed=3) + offset).float().to(device())  # both references see exactly it
+    g = torch.Generator().manual_seed(1)
+    gs = [torch.randn(2, 3, 5, generator=g).to(V.device) for _ in range(4)]
+    x = V.clone().requires_grad_()
+    o = fs.softargmax_confidence(x, 0.5)
+    (dV,) = torch.autograd.grad(list(o[:4]), x, gs)
+    tolerance_check(f"dV at offset {offset:g}", dV, autograd_dV(V, gs), autograd_dV(V.double(), gs),
+                    scale=confidence_dV_scale(V, gs))
+
+
 def test_reference_conventions_for_nonfinite_and_huge_logits():
     """+inf or NaN response: every output NaN (as torch.softmax gives NaN there); ±3e38 in one
     pixel: finite, and equal to the float64 answer."""
@@ -113,7 +131,8 @@ def test_reference_conventions_for_nonfinite_and_huge_logits():
     V[0, 3, 0, 2] = math.nan
     V[0, :3, 0, 3], V[0, 3:, 0, 3] = -3e38, 3e38
     for dtype in (torch.float32, torch.bfloat16, torch.float64):
-        out = fs.reference.softargmax_confidence(V.to(dtype), 0.5)
+        out7 = fs.reference.confidence.softargmax_confidence_forward(V.to(dtype), 0.5)
+        out = SoftArgmaxOutput(*out7[:6])
         for name, o in zip(NAMES, out):
             assert torch.isnan(o[0, 0, :3]).all(), name
             assert torch.isfinite(o[0, 0, 3:]).all(), name
@@ -122,8 +141,7 @@ def test_reference_conventions_for_nonfinite_and_huge_logits():
         assert torch.isnan(P[..., :3]).all() and torch.allclose(P[0, 3:, 0, 3].double(), torch.full((3,), 1 / 3.0,
                                                                                                    dtype=torch.float64))
         gs = [torch.ones(1, 1, 5, dtype=out.index.dtype)] * 4
-        dV = fs.reference.softargmax_confidence_backward(V.to(dtype), out.index, out.expectation, out.confidence,
-                                                         out.logsumexp, *gs, 0.5)
+        dV = fs.reference.softargmax_confidence_backward(V.to(dtype), *confidence_saved_maps(out7), *gs, 0.5)
         assert torch.isnan(dV[..., :3]).all() and torch.isfinite(dV[..., 3:]).all()
 
 
@@ -143,9 +161,8 @@ def test_reference_gradcheck_and_spec_backward():
     assert torch.autograd.gradcheck(f_finite, (V,))
     gs = [torch.randn(2, 3, 4, dtype=torch.float64) for _ in range(4)]
     auto = torch.autograd.grad(f(V), V, gs)[0]
-    out = fs.reference.softargmax_confidence(V.detach(), 0.7)
-    spec = fs.reference.softargmax_confidence_backward(V.detach(), out.index, out.expectation, out.confidence,
-                                                       out.logsumexp, *gs, 0.7)
+    out = fs.reference.confidence.softargmax_confidence_forward(V.detach(), 0.7)
+    spec = fs.reference.softargmax_confidence_backward(V.detach(), *confidence_saved_maps(out), *gs, 0.7)
     assert torch.isfinite(spec).all() and torch.all(spec[0, 1, 0] == 0)
     assert torch.allclose(auto, spec, atol=1e-12)
 
@@ -202,7 +219,7 @@ def test_eager_path_equals_registered_op(backend, monkeypatch):
         o = call(x)
         (d_all,) = torch.autograd.grad(list(o[:4]), x, gs, retain_graph=True)
         (d_ent,) = torch.autograd.grad(o[3], x, gs[3])
-        results.append((*o, d_all, d_ent))
+        results.append((*o[:6], d_all, d_ent))
     for name, a, b in zip(NAMES + ("dV", "dV from entropy alone"), *results):
         assert torch.equal(a.nan_to_num(7.0), b.nan_to_num(7.0)), name
 
@@ -217,7 +234,7 @@ def _penalty_grad(call, V, parameter=False):
 
 PATHS = {
     "eager": lambda x: fs.softargmax_confidence(x, 0.5),
-    "registered op": lambda x: SoftArgmaxOutput(*torch.ops.fastsweep.softargmax_confidence(x, 0.5)),
+    "registered op": lambda x: SoftArgmaxOutput(*torch.ops.fastsweep.softargmax_confidence(x, 0.5)[:6]),
     # a Parameter is not a plain tensor: the public function hands it to the registered op
     "parameter": lambda x: fs.softargmax_confidence(x, 0.5),
 }
@@ -321,6 +338,15 @@ def make_layout(V, layout):
     raise ValueError(layout)
 
 
+def autograd_dV(V, gs, lam=0.5):
+    """dV by autograd through the pure-PyTorch reference in V's dtype (a peer of the op's
+    backward formula): gradients ``gs`` of index, expectation, confidence, entropy (None: unused)."""
+    x = V.detach().clone().requires_grad_()
+    o = fs.reference.softargmax_confidence(x, lam)
+    used = [(a, g.to(a.dtype)) for a, g in zip(o[:4], gs) if g is not None]
+    return torch.autograd.grad([a for a, _ in used], x, [g for _, g in used])[0]
+
+
 def check_kernels(V, lam=0.5, seed=0):
     """Forward outputs, then dV twice: end to end (each backward on its own forward's maps, judged
     at the magnitudes those float32 maps carry) and given one set of saved maps (strict)."""
@@ -328,21 +354,17 @@ def check_kernels(V, lam=0.5, seed=0):
 
     shape = V.shape
     out = K.softargmax_confidence_forward(V, lam)
-    for name, a in zip(NAMES, out):
+    assert len(out) == 7
+    for name, a in zip(NAMES + ("logsumexp_lo",), out):
         assert a.dtype == torch.float32 and a.shape == (shape[0], *shape[2:]), name
     for name, rep in confidence_forward_reports(out, V, lam).items():
         assert rep["ok"], (name, rep)
     g = torch.Generator().manual_seed(seed)
     gs = [torch.randn(shape[0], *shape[2:], generator=g).to(V.device) for _ in range(4)]
-    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *gs, lam)
+    dV = K.softargmax_confidence_backward(V, *confidence_saved_maps(out), *gs, lam)
     assert dV.dtype == V.dtype and dV.shape == V.shape
-    ref = fs.reference.softargmax_confidence(V, lam)
-    ref64 = fs.reference.softargmax_confidence(V.double(), lam)
-    dref = fs.reference.softargmax_confidence_backward(V, ref.index, ref.expectation, ref.confidence,
-                                                      ref.logsumexp, *gs, lam)
-    d64 = fs.reference.softargmax_confidence_backward(V.double(), ref64.index, ref64.expectation, ref64.confidence,
-                                                     ref64.logsumexp, *[x.double() for x in gs], lam)
-    tolerance_check("dV", dV, dref, d64, dims=(1,), scale=confidence_dV_scale(V, ref64, gs, lam))
+    tolerance_check("dV", dV, autograd_dV(V, gs, lam), autograd_dV(V.double(), gs, lam),
+                    scale=confidence_dV_scale(V, gs, lam))
     if V.is_contiguous():  # the arithmetic does not depend on the layout, the addressing is checked above
         rep = confidence_check(V, lam, seed)["dV"]
         assert rep["ok"], rep
@@ -425,11 +447,10 @@ def test_triton_backward_at_large_V_is_relative():
     V = V.to(device())
     out = K.softargmax_confidence_forward(V, 0.5)
     gs = [torch.full((1, 2, 3), x, device=V.device) for x in (0.7, 2.0, 0.3, -1.0)]
-    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *gs, 0.5)
+    dV = K.softargmax_confidence_backward(V, *confidence_saved_maps(out), *gs, 0.5)
     assert torch.isfinite(dV).all()
-    ref = fs.reference.softargmax_confidence(V, 0.5)
-    dref = fs.reference.softargmax_confidence_backward(V, ref.index, ref.expectation, ref.confidence, ref.logsumexp,
-                                                      *gs, 0.5)
+    ref = fs.reference.confidence.softargmax_confidence_forward(V, 0.5)
+    dref = fs.reference.softargmax_confidence_backward(V, *confidence_saved_maps(ref), *gs, 0.5)
     assert torch.allclose(dV.float(), dref.float(), rtol=2 ** -7, atol=1e-6)  # a bfloat16 unit
 
 
@@ -444,7 +465,7 @@ def test_triton_plus_inf_gives_nan_like_the_reference(nan_scratch):
     out = K.softargmax_confidence_forward(V, 0.5)
     ref = fs.reference.softargmax_confidence(V, 0.5)
     gs = [torch.randn(1, 2, 3, device=V.device) for _ in range(4)]
-    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *gs, 0.5)
+    dV = K.softargmax_confidence_backward(V, *confidence_saved_maps(out), *gs, 0.5)
     for name, a, r in zip(NAMES, out, ref):
         assert torch.isnan(a[0, 0, 0]) and torch.isnan(r[0, 0, 0]), name
         assert torch.isfinite(a.flatten()[1:]).all(), name
@@ -460,15 +481,8 @@ def test_triton_backward_skips_missing_gradients(present, nan_scratch):
     V = ordinary_V((2, 13, 5, 7), torch.float32, seed=7).to(device())
     out = K.softargmax_confidence_forward(V, 0.5)
     g = [torch.randn(2, 5, 7, device=V.device) if p else None for p in present]
-    dV = K.softargmax_confidence_backward(V, out[0], out[1], out[2], out[5], *g, 0.5)
-    ref64 = fs.reference.softargmax_confidence(V.double(), 0.5)
-    dense = [torch.zeros(2, 5, 7, dtype=torch.float64, device=V.device) if x is None else x.double() for x in g]
-    d64 = fs.reference.softargmax_confidence_backward(V.double(), ref64.index, ref64.expectation, ref64.confidence,
-                                                     ref64.logsumexp, *dense, 0.5)
-    ref = fs.reference.softargmax_confidence(V, 0.5)
-    dref = fs.reference.softargmax_confidence_backward(V, ref.index, ref.expectation, ref.confidence, ref.logsumexp,
-                                                      *g, 0.5)
-    tolerance_check("dV", dV, dref, d64, dims=(1,), scale=confidence_dV_scale(V, ref64, g))
+    dV = K.softargmax_confidence_backward(V, *confidence_saved_maps(out), *g, 0.5)
+    tolerance_check("dV", dV, autograd_dV(V, g), autograd_dV(V.double(), g), scale=confidence_dV_scale(V, g))
 
 
 @requires_triton
@@ -540,6 +554,4 @@ def test_backward_with_unused_outputs(which, backend, monkeypatch):
     else:
         ones = torch.ones(2, 3, 4, device=V.device)
         g = [ones if n == which else None for n in ("index", "expectation", "confidence", "entropy")]
-        ref64 = fs.reference.softargmax_confidence(V.detach().double(), 0.5)
-        tolerance_check("dV", V.grad, grads[dtype], grads[torch.float64], dims=(1,),
-                        scale=confidence_dV_scale(V.detach(), ref64, g))
+        tolerance_check("dV", V.grad, grads[dtype], grads[torch.float64], scale=confidence_dV_scale(V.detach(), g))

@@ -83,8 +83,9 @@ def test_per_pixel_rule_for_a_volume():
     V = torch.randn(SHAPE, generator=torch.Generator().manual_seed(5)) * 3
     V[0, :, 0, 0] = 1e4
     gs = [torch.randn(SHAPE[0], *SHAPE[2:]) for _ in range(4)]
-    saved = fs.reference.softargmax_confidence(V.double(), 0.5)
-    saved = [saved.index.float(), saved.expectation.float(), saved.confidence.float(), saved.logsumexp.float()]
+    o = fs.reference.confidence.softargmax_confidence_forward(V.double(), 0.5)
+    lse = o[5].float()
+    saved = [o[0].float(), o[3].float(), o[2].float(), lse, (o[5] - lse.double()).float()]
 
     def spec_dV(X):  # SPEC §2.2's backward formula, as the reference writes it
         return fs.reference.softargmax_confidence_backward(X, *[t.to(X.dtype) for t in saved],
@@ -92,11 +93,12 @@ def test_per_pixel_rule_for_a_volume():
 
     d64, d32 = spec_dV(V.double()), spec_dV(V)
     # a float32 peer with its own rounding: the bracket regrouped
-    index, vhat, c, lse = (t[:, None] for t in saved)
+    index, ent, c, lse, lo = (t[:, None] for t in saved)
     gd, gv, gc, gh = (g[:, None] for g in gs)
     gv = gv + 0.5 * c * (1 - c) * gc
     k = torch.arange(SHAPE[1], dtype=torch.float32).view(1, -1, 1, 1)
-    peer = torch.exp(V - lse) * (gd * (k - index) + gv + (gv - gh) * (V - vhat))
+    log_p = (V - lse) - lo
+    peer = torch.exp(log_p) * (gd * (k - index) + gv + (gv - gh) * (log_p + ent))
     tolerance_check("dV", peer, d32, d64, dims=(1,))
     bad = peer.clone()
     k = int(d64[1, :, 4, 7].abs().argmax())

@@ -6,6 +6,12 @@ through the pure-PyTorch reference, recomputed from V, so the gradient it return
 differentiable (the kernels' backward is a closed formula with no derivative of its own). An
 ordinary backward, compiled ones included (AOTAutograd traces without create_graph), runs the
 backward op.
+
+The op returns seven maps: the six public outputs and ``logsumexp_lo``, the rounding error of
+``logsumexp`` (internal, for the backward; the public function drops it). The backward is saved
+V, d̂, ĥ, ĉ, ℓ and ℓ_lo (per-pixel maps only, SPEC §2.2) and forms ``log P_k = (V_k − ℓ) − ℓ_lo``
+and ``V_k − v̂ = log P_k + ĥ``: shift-invariant, where the rounded ℓ and v̂ alone carried ulp(c)
+for logits with a common offset c.
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ def _forward(V: Tensor, lambda_v: float):
         from fastsweep.kernels import confidence as _k
 
         return _k.softargmax_confidence_forward(V, lambda_v)
-    return tuple(t.detach() for t in _ref.softargmax_confidence(V, lambda_v))
+    return tuple(t.detach() for t in _ref.softargmax_confidence_forward(V, lambda_v))
 
 
 def _backward(*args):
@@ -38,7 +44,7 @@ def _backward(*args):
 
 
 @torch.library.custom_op("fastsweep::softargmax_confidence", mutates_args=(), device_types="cpu")
-def _op(V: Tensor, lambda_v: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+def _op(V: Tensor, lambda_v: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     return _forward(V, lambda_v)
 
 
@@ -50,36 +56,36 @@ def _op_cuda(V: Tensor, lambda_v: float):
 @_op.register_fake
 def _op_fake(V: Tensor, lambda_v: float):
     B, _, H, W = V.shape
-    return tuple(V.new_empty((B, H, W), dtype=checks.acc_dtype(V)) for _ in range(6))
+    return tuple(V.new_empty((B, H, W), dtype=checks.acc_dtype(V)) for _ in range(7))
 
 
 @torch.library.custom_op("fastsweep::softargmax_confidence_backward", mutates_args=(), device_types="cpu")
-def _bwd_op(V: Tensor, index: Tensor, expectation: Tensor, confidence: Tensor, logsumexp: Tensor,
+def _bwd_op(V: Tensor, index: Tensor, entropy: Tensor, confidence: Tensor, logsumexp: Tensor, logsumexp_lo: Tensor,
             g_index: Optional[Tensor], g_expectation: Optional[Tensor], g_confidence: Optional[Tensor],
             g_entropy: Optional[Tensor], lambda_v: float) -> Tensor:
-    return _backward(V, index, expectation, confidence, logsumexp, g_index, g_expectation, g_confidence,
+    return _backward(V, index, entropy, confidence, logsumexp, logsumexp_lo, g_index, g_expectation, g_confidence,
                      g_entropy, lambda_v)
 
 
 @_bwd_op.register_kernel("cuda")
-def _bwd_op_cuda(V, index, expectation, confidence, logsumexp, g_index, g_expectation, g_confidence, g_entropy,
-                 lambda_v):
-    return _backward(V, index, expectation, confidence, logsumexp, g_index, g_expectation, g_confidence,
+def _bwd_op_cuda(V, index, entropy, confidence, logsumexp, logsumexp_lo, g_index, g_expectation, g_confidence,
+                 g_entropy, lambda_v):
+    return _backward(V, index, entropy, confidence, logsumexp, logsumexp_lo, g_index, g_expectation, g_confidence,
                      g_entropy, lambda_v)
 
 
 @_bwd_op.register_fake
-def _bwd_op_fake(V, index, expectation, confidence, logsumexp, g_index, g_expectation, g_confidence, g_entropy,
-                 lambda_v):
+def _bwd_op_fake(V, index, entropy, confidence, logsumexp, logsumexp_lo, g_index, g_expectation, g_confidence,
+                 g_entropy, lambda_v):
     return torch.empty_like(V)
 
 
 def _setup_context(ctx, inputs, output):
     V, lambda_v = inputs
-    index, expectation, confidence, _, prob, lse = output
-    ctx.save_for_backward(V, index, expectation, confidence, lse)
+    index, _, confidence, entropy, prob, lse, lse_lo = output
+    ctx.save_for_backward(V, index, entropy, confidence, lse, lse_lo)
     ctx.lambda_v = lambda_v
-    ctx.mark_non_differentiable(prob, lse)
+    ctx.mark_non_differentiable(prob, lse, lse_lo)
     # unused outputs arrive as None (handled below) instead of freshly zero-filled maps
     ctx.set_materialize_grads(False)
 
@@ -99,14 +105,14 @@ def _backward_from_ctx(ctx, grads, backward):
     g_index, g_expectation, g_confidence, g_entropy = grads[:4]
     if g_index is None and g_expectation is None and g_confidence is None and g_entropy is None:
         return None, None
-    V, index, expectation, confidence, lse = ctx.saved_tensors
+    V, index, entropy, confidence, lse, lse_lo = ctx.saved_tensors
     if torch.is_grad_enabled():
         # create_graph=True: the caller will differentiate dV (w.r.t. V or the gradients), which
         # the kernels' backward cannot give; the reference's autograd can, correctly
         return _differentiable_backward(V, grads[:4], ctx.lambda_v), None
     # the backward folds g_c into g_v (the confidence enters only through v̂, SPEC §2.2) and
     # skips the gradients that are None, in one launch
-    dV = backward(V, index, expectation, confidence, lse, g_index, g_expectation, g_confidence, g_entropy,
+    dV = backward(V, index, entropy, confidence, lse, lse_lo, g_index, g_expectation, g_confidence, g_entropy,
                   ctx.lambda_v)
     return dV, None
 
@@ -165,5 +171,5 @@ def softargmax_confidence(V: Tensor, lambda_v: float = 0.5) -> SoftArgmaxOutput:
     """
     V = checks.confidence_args(V)
     if plain_eager(V):
-        return SoftArgmaxOutput(*_Eager.apply(V, float(lambda_v)))
-    return SoftArgmaxOutput(*_op(V, float(lambda_v)))
+        return SoftArgmaxOutput(*_Eager.apply(V, float(lambda_v))[:6])
+    return SoftArgmaxOutput(*_op(V, float(lambda_v))[:6])
