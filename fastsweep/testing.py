@@ -1,16 +1,17 @@
 """Helpers to check a kernel against its reference (used by the tests and the GPU check).
 
-The tolerance rule (flash-attention's, DEVELOPERS.md), applied element by element: a kernel's
-error against the float64 reference is at most about twice the error the reference itself makes
-in the same dtype *at that element* (or at that pixel, see ``dims``), plus a few float32 units
-relative to the element's own scale. A bound taken over the whole tensor lets one extreme pixel
-(logits at 1e4, say) excuse any error at every ordinary pixel; this one does not.
+The tolerance rule (flash-attention's, STYLE.md), applied element by element and relative at
+every magnitude: a kernel's error against the float64 reference is at most about twice the error
+the reference itself makes in the same dtype *at that element*, plus a few float32 units of the
+element's scale — its own size, or the size of what it is made from (``scale=``). A bound taken
+over the whole tensor lets one extreme pixel (logits at 1e4, say) excuse any error at every
+ordinary pixel, and an absolute allowance lets a 10 % error through at 3e-5; this one does neither.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Optional, Sequence, Union
 
 import torch
 
@@ -23,6 +24,8 @@ __all__ = ["max_err", "tolerance_check", "tolerance_report", "REL_FLOOR", "confi
 # the 128 rows of a BLOCK_D = 128 chunk one after another: d̂ at D = 272, logits at 1e8), while a
 # 1e-4 relative error at one pixel exceeds the floor 26-fold (tests/test_testing.py).
 REL_FLOOR = 32 * 2.0 ** -23
+
+Dims = Union[int, Sequence[int], None]
 
 
 def _abs_err(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -41,25 +44,42 @@ def max_err(a: torch.Tensor, b: torch.Tensor) -> float:
     return float(_abs_err(a[m], b[m]).max())
 
 
-def _reduce(t: torch.Tensor, dims: Optional[Sequence[int]]) -> torch.Tensor:
-    if not dims or t.ndim == 0:
-        return t
-    return t.amax(dim=tuple(dims), keepdim=True).expand_as(t)
+def _normalise_dims(dims: Dims, ndim: int) -> tuple:
+    """``dims`` as a tuple of non-negative dimensions of an ``ndim``-D tensor: an int or a
+    sequence of ints, negative counting from the end (as ``torch.amax``)."""
+    if dims is None:
+        return ()
+    seq = (dims,) if isinstance(dims, int) and not isinstance(dims, bool) else dims
+    if isinstance(seq, (str, bytes)) or not isinstance(seq, Sequence) or any(
+            isinstance(d, bool) or not isinstance(d, int) for d in seq):
+        raise TypeError(f"dims: expected an int or a sequence of ints, got {dims!r}")
+    out = []
+    for d in seq:
+        if not -ndim <= d < ndim:
+            raise ValueError(f"dims: dimension {d} is out of range for a {ndim}-D tensor "
+                             f"(expected {-ndim}..{ndim - 1})")
+        out.append(d % ndim)
+    return tuple(sorted(set(out)))
 
 
-def tolerance_report(out, ref_same_dtype, ref64, *, dims: Optional[Sequence[int]] = None,
-                     rel_floor: float = REL_FLOOR, floor: float = 1.0, scale=None) -> dict:
+def tolerance_report(out, ref_same_dtype, ref64, *, scale=None, dims: Dims = None,
+                     rel_floor: float = REL_FLOOR) -> dict:
     """The numbers behind :func:`tolerance_check`, without raising.
 
     Returns ``{"ok", "nan_ok", "max_err", "worst_ratio", "worst_index", "worst_err", "worst_bound",
-    "worst_ref_err"}``: ``worst_ratio`` is the largest ``err / bound`` (ok means <= 1).
+    "worst_ref_err", ...}``: ``worst_ratio`` is the largest ``err / bound`` (ok means <= 1).
     """
-    a = out.detach().double()
+    a = out.detach()
+    if not a.is_floating_point():
+        raise TypeError(f"out: expected a floating tensor, got {a.dtype}")
+    finfo = torch.finfo(a.dtype)
+    a = a.double()
     r = ref_same_dtype.detach().double().to(a.device)
     r64 = ref64.detach().double().to(a.device)
     if a.shape != r64.shape or r.shape != r64.shape:
         raise ValueError(f"shapes differ: out {tuple(a.shape)}, ref_same_dtype {tuple(r.shape)}, "
                          f"ref64 {tuple(r64.shape)}")
+    dims = _normalise_dims(dims, a.ndim)
     nan64 = torch.isnan(r64)
     rep = {"nan_ok": torch.equal(torch.isnan(a), nan64), "nan_out": int(torch.isnan(a).sum()),
            "nan_ref": int(nan64.sum())}
@@ -69,14 +89,17 @@ def tolerance_report(out, ref_same_dtype, ref64, *, dims: Optional[Sequence[int]
     e_ref = torch.where(nan64, torch.zeros_like(r), _abs_err(r, r64))
     e_ref = torch.where(torch.isfinite(e_ref), e_ref, torch.zeros_like(e_ref))
     mag = torch.where(torch.isfinite(r64), r64.abs(), torch.zeros_like(r64))
-    if scale is None:
-        scale = mag
-    else:
-        scale = scale.detach().double().to(a.device).expand_as(a)
-        scale = torch.where(torch.isfinite(scale), scale, torch.zeros_like(scale))
-    scale = _reduce(scale, dims).clamp(min=floor)
-    bound = 2 * _reduce(e_ref, dims) + torch.finfo(out.dtype).eps * mag + rel_floor * scale
-    ratio = err / bound
+    s = mag
+    if scale is not None:
+        s = torch.as_tensor(scale, dtype=torch.float64, device=a.device).detach().abs().expand_as(a)
+        s = torch.where(torch.isfinite(s), s, torch.zeros_like(s))
+    if dims:  # the scale (never the reference's error) shared over dims
+        s = s.amax(dim=dims, keepdim=True).expand_as(a)
+    # below the dtype's smallest normal number values are held to a fixed spacing: that spacing
+    # (eps·tiny) is the only absolute allowance, so an exact 0 passes and 0/0 never happens
+    tiny = finfo.smallest_normal
+    bound = (2 * e_ref + finfo.eps * mag.clamp(min=tiny) + rel_floor * torch.maximum(s, mag).clamp(min=tiny))
+    ratio = torch.where(err == 0, torch.zeros_like(err), err / bound)
     rep["max_err"] = float(err.max()) if err.numel() else 0.0
     if ratio.numel():
         worst = int(torch.argmax(ratio))
@@ -91,31 +114,41 @@ def tolerance_report(out, ref_same_dtype, ref64, *, dims: Optional[Sequence[int]
     return rep
 
 
-def tolerance_check(name, out, ref_same_dtype, ref64, rel_floor: float = REL_FLOOR, *,
-                    dims: Optional[Sequence[int]] = None, floor: float = 1.0, scale=None) -> float:
+def tolerance_check(name, out, ref_same_dtype, ref64, rel_floor: float = REL_FLOOR, *, scale=None,
+                    dims: Dims = None) -> float:
     """Assert the kernel's output is as close to the float64 reference as the rule allows.
 
-    Element by element, with ``e_ref = |ref_same_dtype − ref64|`` and ``s = max(|ref64|, floor)``::
+    Element by element, with ``e_ref = |ref_same_dtype − ref64|``, ``s = max(|ref64|, |scale|)``
+    and ``tiny`` the smallest normal number of ``out``'s dtype::
 
-        |out − ref64| <= 2·e_ref + eps(out.dtype)·|ref64| + rel_floor·s
+        |out − ref64| <= 2·e_ref + eps(out)·max(|ref64|, tiny) + rel_floor·max(s, tiny)
 
-    twice the same-dtype reference's own error at that element, plus one unit in the last place
-    of the output's dtype (float16/bfloat16 dV: two roundings of one float32 value may land on
-    neighbouring values), plus ``rel_floor`` (32 float32 units) of the element's own scale.
+    twice the same-dtype reference's own error at that element, one unit in the last place of
+    the output's dtype (float16/bfloat16 dV: two roundings of one float32 value may land on
+    neighbouring values), plus ``rel_floor`` (32 float32 units) of the element's scale.
 
-    ``dims`` makes the rule per pixel instead: ``e_ref`` and ``s`` are the largest over those
-    dimensions (e.g. ``dims=(1,)`` for dV ``(B, D, H, W)``: a pixel's D gradients share its
-    reference error and scale, so a tiny ``P_k`` far from the peak is judged at the pixel's scale).
-    ``floor`` is the smallest scale (1: these ops' outputs are O(1) quantities; pass 0 for a
-    purely relative rule). ``scale`` (a tensor broadcastable to ``out``) replaces ``|ref64|`` as
-    the element's scale where the output is made from larger magnitudes than its own, e.g. a
-    gradient from saved float32 maps whose own rounding moves it (:func:`confidence_dV_scale`).
+    Relative at every magnitude. A value that float64 computes as (nearly) 0 but float32 does
+    not is a cancellation — terms that (nearly) cancel, each rounded to its own size — and no
+    absolute floor is right for it: 1e-8 is exact for a difference of two numbers of 1e-9 and
+    wrong by orders for one of two numbers of size 1. Its allowance comes from the size of what
+    it is made from, passed as ``scale`` (a tensor broadcastable to ``out``, or a number: e.g.
+    ``Σ w·|f|`` for an interpolation ``Σ w·f``, a gradient's ``Σ |terms|``), or from the
+    same-dtype reference's own error where the reference cancels the same way. The one absolute
+    allowance is the dtype's own: below its smallest normal number (1.2e-38 in float32, 6.1e-5
+    in float16) a dtype holds values to a fixed spacing, ``eps·tiny``. So an exact 0 passes and
+    any error at a 0 is judged against ``scale`` alone.
+
+    ``dims`` (an int or a sequence of ints) shares the *scale* over those dimensions — for an
+    output whose every element is made from the whole group, e.g. the components of a
+    normalised vector, each rounded to the vector's norm. The reference's error is never shared:
+    one element's rounding excuses no other. dV of softargmax_confidence needs no ``dims``: its
+    per-element scale is :func:`confidence_dV_scale`.
 
     NaN must appear exactly where ``ref64`` has NaN; ±inf equal to ``ref64`` is no error, ±inf
     elsewhere fails. Where the same-dtype reference is itself NaN or infinitely off, it excuses
     nothing. Returns the largest error.
     """
-    rep = tolerance_report(out, ref_same_dtype, ref64, dims=dims, rel_floor=rel_floor, floor=floor, scale=scale)
+    rep = tolerance_report(out, ref_same_dtype, ref64, dims=dims, rel_floor=rel_floor, scale=scale)
     if not rep["nan_ok"]:
         raise AssertionError(f"{name}: NaN pattern differs from the reference "
                              f"({rep['nan_out']} vs {rep['nan_ref']} NaN)")
@@ -222,8 +255,8 @@ def confidence_scales(V: torch.Tensor, lambda_v: float = 0.5) -> dict:
       that carries the logits' offset);
     * ĉ = σ(λ·v̂): ``ĉ + λ·ĉ(1 − ĉ)·scale(v̂)``;
     * ĥ = log s − Σ z_d·P_d: ``scale(log s) + Σ P_d·|z_d| + Σ P_d·|V_d − v̂|·r_d`` — no
-      cancellation (both terms >= 0), but log s of an s rounded near 1 is known to one unit
-      absolutely: a peaked pixel's ĥ of 1e-9 is no better than 1e-7 in float32;
+      cancellation (both terms >= 0), but log s is known to one unit of 1 only (s >= 1 is
+      rounded to its size: at a peaked pixel s = 1 + 1e-10 is 1), whatever ĥ's own size;
     * ℓ = m + log s: ``|ℓ| + |m| + scale(log s)``;
     * p̂ = P at d̂, P_i = e^{z_i}/s: ``P_i·(r_i + scale(log s))`` interpolated at the float64 d̂,
       plus the slope ``|P_⌈d̂⌉ − P_⌊d̂⌋|·scale(d̂)``: a p̂ taken at a float32 d̂ moves with it
@@ -267,11 +300,10 @@ def _prob_scale(P, z, log_s_scale, index):
 
 def _prob_slope(P, index):
     """|P_⌈d̂⌉ − P_⌊d̂⌋| ``(B, H, W)``: how far p̂ moves per unit of d̂."""
-    D = P.shape[1]
-    d = torch.nan_to_num(index, nan=0.0).clamp(0, D - 1)
-    i0 = torch.floor(d).long()
-    i1 = (i0 + 1).clamp(max=D - 1)
-    return (P.gather(1, i1[:, None]) - P.gather(1, i0[:, None]))[:, 0].abs()
+    from fastsweep.reference.confidence import prob_at
+
+    i0 = torch.floor(torch.nan_to_num(index, nan=0.0).clamp(0, P.shape[1] - 1))
+    return (prob_at(P, (i0 + 1).clamp(max=P.shape[1] - 1)) - prob_at(P, i0)).abs()
 
 
 def confidence_forward_reports(out, V: torch.Tensor, lambda_v: float = 0.5) -> dict:
