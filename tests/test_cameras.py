@@ -227,3 +227,44 @@ def test_bad_camera_inputs():
         fs.Rig([cam, cam], torch.zeros(3, 6))
     with pytest.raises(ValueError, match="method"):
         cam.unproject(torch.zeros(1, 2), method="fast")
+
+
+def test_broken_omnimvs_configs_name_the_file_and_camera(tmp_path):
+    import yaml
+
+    good = yaml.safe_load(open(sample_config("sunny_single")))
+
+    def write(name, mutate):
+        cfg = yaml.safe_load(yaml.safe_dump(good))
+        mutate(cfg)
+        path = tmp_path / name
+        path.write_text(yaml.safe_dump(cfg))
+        return path
+
+    cases = [
+        (write("no_poly.yaml", lambda c: c["cameras"][1].pop("poly")), r"no_poly.yaml: camera 1: missing poly"),
+        (write("pose5.yaml", lambda c: c["cameras"][2].update(pose=c["cameras"][2]["pose"][:5])),
+         r"pose5.yaml: camera 2: pose: expected 6 values"),
+        (write("count.yaml", lambda c: c["cameras"][0].update(inv_poly=[3, 1.0, 2.0])),
+         r"count.yaml: camera 0: inv_poly: leading count 3 does not match 2"),
+        (write("nocams.yaml", lambda c: c.update(cameras=[])), r"nocams.yaml: not an OmniMVS config"),
+    ]
+    (tmp_path / "binary.yaml").write_bytes(b"\x00\xff\xfe: [")
+    cases.append((tmp_path / "binary.yaml", r"binary.yaml: not a YAML file"))
+    for path, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            fs.Rig.from_omnimvs_config(path)
+    with pytest.raises(FileNotFoundError, match="nowhere.yaml: OmniMVS config not found"):
+        fs.Rig.from_omnimvs_config(tmp_path / "nowhere.yaml")
+
+
+def test_valid_masks_on_the_real_rigs_are_the_unprojection_test():
+    # the closed form Rig.valid_masks uses is the same test unproject() makes (item 2 of issue 17:
+    # one implementation, the fast one), at full resolution on both captures' first camera
+    for name in ("sunny_single", "itbt_sample"):
+        cam = fs.Rig.from_omnimvs_config(sample_config(name)).cameras[0]
+        h, w = cam.image_size
+        rows = torch.arange(0, h, 3, dtype=torch.float64)
+        vv, uu = torch.meshgrid(rows, torch.arange(w, dtype=torch.float64), indexing="ij")
+        slow = torch.isfinite(cam.unproject(torch.stack([uu, vv], -1))).all(-1)
+        assert torch.equal(cam.valid_mask()[::3], slow), name

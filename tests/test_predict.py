@@ -9,6 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+import fastsweep as fs
 from conftest import sample_config
 from fastsweep import data as fsdata
 from fastsweep import models, synthetic
@@ -295,3 +296,43 @@ def test_the_shipped_model_works_out_of_the_box(tmp_path):
     conf = np.load(tmp_path / "pred" / "00001" / "confidence.npy")
     assert conf.shape == (H, W) and np.isfinite(conf).all() and 0 < conf.min() and conf.max() < 1
     assert (tmp_path / "pred" / "00001" / "points.ply").stat().st_size > 1000
+
+
+def test_checkpoint_files_that_are_not_checkpoints_name_the_file(tmp_path, checkpoints):
+    import pickle
+
+    from fastsweep.checkpoint import load_checkpoint
+
+    (tmp_path / "text.pt").write_text("hello\n")
+    good = open(checkpoints[True], "rb").read()
+    (tmp_path / "truncated.pt").write_bytes(good[: len(good) // 2])
+    with open(tmp_path / "foreign.pt", "wb") as fh:
+        pickle.dump({1: {1, 2}}, fh)  # a pickle of objects torch.load(weights_only=True) refuses
+    torch.save({"state": 1}, tmp_path / "other.pt")
+    for name in ("text.pt", "truncated.pt", "foreign.pt", "other.pt"):
+        with pytest.raises(ValueError, match=rf"{name}: not a fastsweep checkpoint"):
+            load_checkpoint(tmp_path / name)
+
+
+def test_a_failed_save_leaves_no_partial_file(tmp_path, checkpoints):
+    net, _ = load_model(checkpoints[True])
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(IsADirectoryError, match="taken: is a folder"):
+        save_checkpoint(tmp_path / "taken", net)
+
+    def full_disk(obj, f, *a, **k):
+        open(f, "wb").write(b"partial")
+        raise OSError(28, "No space left on device")
+
+    import unittest.mock
+
+    with unittest.mock.patch("torch.save", full_disk), pytest.raises(OSError, match="No space left"):
+        save_checkpoint(tmp_path / "model.pt", net)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken"]
+
+
+def test_a_model_for_four_cameras_refuses_a_two_camera_rig(checkpoints):
+    net, _ = load_model(checkpoints[True])
+    two = fs.Rig(net.rig.cameras[:2], net.rig.poses[:2], min_depth=net.rig.min_depth)
+    with pytest.raises(ValueError, match="trained for 4 cameras, the capture has 2"):
+        bind_network(net, two)
