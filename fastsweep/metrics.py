@@ -28,24 +28,41 @@ def _valid(valid, like: torch.Tensor) -> torch.Tensor:
 
 
 def index_errors(index, gt_index, valid, num_indices: int) -> dict:
-    """``{"mae", "rms", "over1", "over3", "over5"}`` over valid pixels: MAE and RMS of ε (in %
-    of the index range), and the share of pixels (in %) with ε > 1, 3, 5."""
+    """The index errors of one map over its valid pixels (Table II; OmniMVS ``evalError``).
+
+    Returns ``{"mae", "mse", "rms", "over1", "over3", "over5", "valid_pixels",
+    "nonfinite_pixels"}``: the mean, mean square and root mean square of ε (in % of the index
+    range), the share of pixels (in %) with ε > 1, 3, 5, and the pixel counts. A pixel counts
+    where ``valid`` holds, the ground truth is finite and the prediction is finite: as OmniMVS
+    drops NaN predictions from the valid pixels, non-finite ones (NaN, ±inf) are dropped here
+    and counted in ``nonfinite_pixels`` (of the valid pixels with finite ground truth). With no
+    pixel left every measure is NaN (never 0, which would read as perfect).
+    """
     valid = _valid(valid, index) & torch.isfinite(gt_index)
-    e = percent_error(index.double(), gt_index.double(), num_indices)[valid]
+    finite = torch.isfinite(index)
+    counted = valid & finite
+    e = percent_error(index.double(), gt_index.double(), num_indices)[counted]
+    out = {"valid_pixels": int(e.numel()), "nonfinite_pixels": int((valid & ~finite).sum())}
     if e.numel() == 0:
-        return {k: float("nan") for k in ("mae", "rms", "over1", "over3", "over5")}
+        return {**{k: float("nan") for k in ("mae", "mse", "rms", "over1", "over3", "over5")}, **out}
+    mse = float((e * e).mean())
     return {
         "mae": float(e.mean()),
-        "rms": float(torch.sqrt((e * e).mean())),
+        "mse": mse,
+        "rms": math.sqrt(mse),
         "over1": float(100.0 * (e > 1).double().mean()),
         "over3": float(100.0 * (e > 3).double().mean()),
         "over5": float(100.0 * (e > 5).double().mean()),
+        **out,
     }
 
 
 def outlier_ratio(percent_error: torch.Tensor, valid=None, tau: float = 1.0) -> float:
-    """Share (0..1) of valid pixels with ε > τ."""
-    valid = _valid(valid, percent_error)
+    """Share (0..1) of valid pixels with ε > τ; pixels whose ε is not finite (a NaN or infinite
+    prediction) are left out, not counted as inliers. NaN when no pixel is left."""
+    valid = _valid(valid, percent_error) & torch.isfinite(percent_error)
+    if not bool(valid.any()):
+        return float("nan")
     return float((percent_error[valid] > tau).double().mean())
 
 
@@ -56,11 +73,14 @@ def auc(confidence: torch.Tensor, percent_error: torch.Tensor, valid=None, tau: 
     (ε > τ) among the top ρ is taken, pixels of equal confidence entering together; the integral
     is the mean over ρ = 1/n, 2/n, …, 1. Lower is better; a perfect ranking reaches
     :func:`opt_auc` of the outlier ratio, a random one about 100·ε. NaN confidence ranks last.
+    Pixels whose ε is not finite (a NaN or infinite prediction) are left out, as
+    :func:`index_errors` leaves them out; NaN when no pixel is left.
     """
     valid = _valid(valid, confidence)
     if percent_error.shape != confidence.shape:
         raise ValueError(f"percent_error: expected shape {tuple(confidence.shape)}, got "
                          f"{tuple(percent_error.shape)}")
+    valid = valid & torch.isfinite(percent_error)
     c = confidence[valid].double().flatten()
     c = torch.where(torch.isnan(c), torch.full_like(c, -math.inf), c)
     out = (percent_error[valid].flatten() > tau).double()

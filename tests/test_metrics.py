@@ -92,3 +92,33 @@ def test_normal_errors_by_hand():
         fs.metrics.normal_errors(n, gt[:, :, :1])
     nothing = fs.metrics.normal_errors(n, gt, torch.zeros(1, 2, 4, dtype=torch.bool))
     assert math.isnan(nothing["mean"]) and math.isnan(nothing["coverage"])
+
+
+# ---- non-finite predictions (issue 16, item 1) ----------------------------------------------------
+
+def test_nonfinite_predictions_are_dropped_not_scored_as_perfect():
+    """OmniMVS (``evalError``) drops NaN predictions from the valid pixels; so does fastsweep,
+    and ±inf with them, and reports how many it dropped."""
+    gt = torch.zeros(1, 2, 4)
+    # ε = 0, 0.5, 2.5, 10 % on four finite pixels; NaN, +inf, −inf on three; one pixel invalid
+    idx = torch.tensor([[[0.0, 0.48, 2.4, 9.6], [math.nan, math.inf, -math.inf, math.nan]]])
+    valid = torch.ones(1, 2, 4, dtype=torch.bool)
+    valid[0, 1, 3] = False
+    e = fs.metrics.index_errors(idx, gt, valid, 96)
+    assert e["mae"] == pytest.approx(13 / 4)
+    assert e["mse"] == pytest.approx((0 + 0.25 + 6.25 + 100) / 4)
+    assert e["rms"] == pytest.approx(math.sqrt(e["mse"]))
+    assert e["over1"] == pytest.approx(50.0) and e["over5"] == pytest.approx(25.0)  # 2 and 1 of 4, not of 7
+    assert e["valid_pixels"] == 4 and e["nonfinite_pixels"] == 3
+    err = fs.metrics.percent_error(idx, gt, 96)
+    assert fs.metrics.outlier_ratio(err, valid) == pytest.approx(0.5)  # not 2/7: NaN is no inlier
+    conf = torch.tensor([[[4.0, 3.0, 2.0, 1.0], [9.0, 9.0, 9.0, 9.0]]])  # the NaN pixels ranked first
+    finite = valid & torch.isfinite(idx)
+    assert fs.metrics.auc(conf, err, valid) == pytest.approx(fs.metrics.auc(conf, err, finite))
+    assert fs.metrics.auc(conf, err, valid) == pytest.approx(100 * (0 + 0 + 1 / 3 + 2 / 4) / 4)
+    # a frame of nothing but non-finite predictions: NaN measures, not 0 (= perfect)
+    none = fs.metrics.index_errors(torch.full_like(gt, math.nan), gt, valid, 96)
+    assert all(math.isnan(none[k]) for k in ("mae", "mse", "rms", "over1", "over3", "over5"))
+    assert none["valid_pixels"] == 0 and none["nonfinite_pixels"] == 7
+    nan_err = torch.full_like(gt, math.nan)
+    assert math.isnan(fs.metrics.auc(conf, nan_err, valid)) and math.isnan(fs.metrics.outlier_ratio(nan_err, valid))
