@@ -231,13 +231,21 @@ def test_dataset_loads_fixture_exactly(tiny_dataset):
     inv = written[("inv", 2)].astype(np.float64)
     expect_index = torch.from_numpy(inv * 31 * 1.0)  # (D−1)·q/q_max with q_max = 1/min_depth = 1
     torch.testing.assert_close(s["gt_index"].double(), expect_index, rtol=1e-6, atol=1e-6)
-    assert s["valid"].all()  # the sky corner (q = 0) is index 0: valid, not an enclosed hole
+    assert torch.equal(s["gt_inverse_depth"], torch.from_numpy(written[("inv", 2)]))  # as read, for the protocol
+    # the sky corner (q = 0): below index 0 under the paper's protocol (the default), out of the
+    # valid mask; the earlier rule counted it as index 0. Not an enclosed hole either way.
+    sky = torch.zeros(12, 48, dtype=torch.bool)
+    sky[0, :3] = True
+    assert torch.equal(s["valid"], ~sky)
+    earlier = fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, protocol="fastsweep")[1]
+    assert earlier["valid"].all() and torch.equal(earlier["gt_index"], s["gt_index"])
     # SPEC §3 normals from the GT index against the renderer's analytic normals
     ang = torch.rad2deg(fs.losses.normal_angle(s["gt_normals"][None], written[("normals", 2)][None]))[0]
     ok = torch.isfinite(ang)
     assert ok.float().mean() > 0.9 and float(ang[ok].median()) < 3.0
     b = fs.data.collate([ds[0], ds[2]])
     assert b["images"].shape == (2, K, 3, h, w) and b["gt_index"].shape == (2, 12, 48)
+    assert b["gt_inverse_depth"].shape == (2, 12, 48) and b["gt_inverse_depth"].dtype == torch.float32
     assert b["names"] == ["tinyset/00001", "tinyset/00003"]
     # split lists of file names
     assert fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32, split="train").frames == [1, 3]
@@ -264,6 +272,34 @@ def test_dataset_gt_resampled_rows(tmp_path):
     lat = (np.arange(H) - (H - 1) / 2) / ((H - 1) / 2) * 45.0
     rows = np.rint(lat / 90.0 * ((gh - 1) / 2) + (gh - 1) / 2).astype(int)
     assert rows.tolist() == list(range(80, 240))
+
+
+def test_dataset_taller_gt_is_centre_cropped_and_frames_by_number(tmp_path):
+    """A GT map taller than the output, of its width and angular step: centre-cropped before
+    anything else under the paper's protocol (OmniMVS ``loadGTInvdepthIndex``: rows from
+    ``int(round((g_h − H)/2))``, Python's round: 2.5 -> 2), resampled by latitude under the
+    earlier rule; the valid mask follows from the cropped map."""
+    rig = synthetic.default_rig(0.06, min_depth=1.0)
+    # 13 rows at the step of 32 columns cover ±73.125°; the output 8x32 covers ±45°
+    written = write_omnimvs_folder(tmp_path / "tall", rig, seeds=[4, 8], gt_size=(13, 32), num_indices=8,
+                                   gt_phi_deg=180.0 * 13 / 32)
+    inv = written[("inv", 2)]
+    assert inv.shape == (13, 32) and int(round((13 - 8) / 2.0)) == 2
+    ds = fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, split=[2])
+    assert ds.frames == [2]
+    s = ds[0]
+    assert torch.equal(s["gt_inverse_depth"], torch.from_numpy(inv[2:10]))
+    q = inv[2:10].astype(np.float64)
+    torch.testing.assert_close(s["gt_index"].double(), torch.from_numpy(q * 7), rtol=1e-6, atol=1e-6)
+    # the written sky corner sits in the cropped-away row 0: every output pixel counts
+    assert s["valid"].all()
+    lat = fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, protocol="fastsweep")[1]
+    rows = np.rint((np.arange(8) - 3.5) / 3.5 * 45.0 / (180.0 * 13 / 32) * 6 + 6).astype(int)
+    assert rows.tolist() != list(range(2, 10))  # the two rules pick other rows here
+    assert torch.equal(lat["gt_inverse_depth"], torch.from_numpy(inv[rows]))
+    assert fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, max_frames=1).frames == [1]
+    with pytest.raises(ValueError, match="split"):
+        fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, split=[object()])
 
 
 def test_dataset_clear_errors(tiny_dataset, tmp_path):
@@ -325,7 +361,8 @@ def test_official_splits_and_enclosed_sky_holes(tmp_path):
     inv[6, 20] = 0.0
     cv2.imwritemulti(str(p), [pages[0], inv])
     s = fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32)[0]
-    assert not bool(s["valid"][6, 20]) and int((~s["valid"]).sum()) == 1
+    assert not bool(s["valid"][6, 20]) and int((~s["valid"]).sum()) == 1 + 3  # the hole and the sky corner
+    assert float(s["gt_inverse_depth"][6, 20]) == 0.0  # the GT as read: the protocol decides
 
 
 def test_real_captures_load_without_gt():

@@ -14,7 +14,8 @@ COMMANDS = {f"fastsweep.commands.{c}" for c in ("demo", "train", "eval", "predic
 # the floors, bottom to top; a module may import from its own floor and those below
 LIBRARY = ("dtypes", "packed_rig", "checks", "backend", "types", "cameras", "geometry", "kernels", "reference", "ops", "nn",
            "losses", "metrics", "testing", "synthetic")
-SHARED = ("checkpoint", "models", "data", "classical", "inference", "evaluate", "pictures", "export", "train")
+SHARED = ("checkpoint", "models", "protocol", "data", "classical", "inference", "evaluate", "pictures", "export",
+          "train")
 TOP = ("commands", "cli", "__main__")
 
 

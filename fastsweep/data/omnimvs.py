@@ -15,11 +15,15 @@ size), page 1 the float32 inverse depth in 1/m, one channel, deflate-compressed;
 is named by the GT width and the file by the frame number with 5 digits whatever the images'
 format. ``cv2.imread`` reads only the first page (the thumbnail!): pages are read with
 ``cv2.imreadmulti`` and the float page is taken. Sunny/Cloudy/Sunset GT covers ±45° (160×640),
-OmniThings/OmniHouse ±90° (320×640, cropped to the central rows for ±45°: here every output row
-samples the GT row at its latitude, which at 160×640 is exactly that crop). As the official
-loader does, holes of infinite depth (q < 1e-3, beyond 1 km) enclosed by finite depth
-(5×5 closing) are invalid; so is any index outside ``[0, D−1]``. A ``.png`` GT (uint16,
-``q = value·q_max/65500``, the official quantised form) is read too.
+OmniThings/OmniHouse ±90° (320×640, centre-cropped to 160×640 for ±45°, as the official loader
+does). A ``.png`` GT (uint16, ``q = value·q_max/65500``, the official quantised form) is read too.
+
+Which GT pixels count is the evaluation protocol's (:mod:`fastsweep.protocol`), not the
+loader's: a sample carries the inverse depth it read, fitted to the output grid by the
+protocol (``gt_inverse_depth``), and :func:`fastsweep.evaluate.evaluate` decides from it. The
+sample's ``valid`` is the dataset's protocol's rule (``protocol=``, default ``"omnimvs"``: GT
+index in ``[0, D]``, sky and infinite holes out) — the mask the training loss uses, as the
+official code trains with the mask it evaluates with.
 
 Split lists: the public archives ship none; the official code hard-codes the frames
 (``utils/dbhelper.py``): Sunny/Cloudy/Sunset train 1–700, test 701–1000; OmniThings train
@@ -41,6 +45,7 @@ import torch
 
 from ..cameras import Rig
 from ..geometry import inverse_depth_to_index, normals_from_index
+from ..protocol import resolve_protocol
 
 __all__ = ["OmniMVSDataset", "collate", "read_inverse_depth", "OFFICIAL_SPLITS"]
 
@@ -95,8 +100,8 @@ def collate(samples: Sequence[dict]) -> dict:
     if not samples:
         raise ValueError("samples: expected at least one sample")
     out = {}
-    for key in ("images", "masks", "gt_index", "valid", "gt_normals"):
-        vals = [s[key] for s in samples]
+    for key in ("images", "masks", "gt_inverse_depth", "gt_index", "valid", "gt_normals"):
+        vals = [s.get(key) for s in samples]
         if all(v is None for v in vals):
             out[key] = None
         elif any(v is None for v in vals):
@@ -116,15 +121,22 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         num_indices: D, for the inverse-depth index ``(D−1)·q/q_max``, ``q_max = 1/min_depth``.
         split: None (the config's ``dataset.start..end`` frames, or every frame of ``cam1`` when
             the config gives no range), ``"train"``/``"test"``/``"val"`` (a list file, else the
-            official split of a public dataset) or the path of a list file.
+            official split of a public dataset), the path of a list file, or a sequence of frame
+            numbers (e.g. :func:`fastsweep.protocol.paper_frames`).
         min_depth: overrides the config's ``omnimvs_sweep_min_depth``.
         require_gt: raise (naming the folder) when there is no ground truth; otherwise frames
             come without it (``gt_*`` None), as ``predict`` needs.
         phi_max_deg: half-height of the output grid (the paper's ±45°).
+        protocol: the :class:`fastsweep.protocol.Protocol` (or its name) whose rule makes
+            ``valid`` and fits the GT to the output grid.
+        max_frames: keep only the first this many frames of the selection (their files alone
+            are checked).
 
-    ``ds[i]``: ``{"images": (K, 3, h, w), "masks": (K, h, w) True = invalid, "gt_index": (H, W)
-    | None, "valid": (H, W) | None, "gt_normals": (3, H, W) | None, "name": str}`` — the batch
-    dict without the batch axis; :func:`collate` stacks them. Missing files and folders raise
+    ``ds[i]``: ``{"images": (K, 3, h, w), "masks": (K, h, w) True = invalid,
+    "gt_inverse_depth": (H, W) float32 1/m as read (fitted to the output grid) | None,
+    "gt_index": (H, W) float32 on the network's hypotheses (q_0 = 0) | None, "valid": (H, W)
+    bool | None, "gt_normals": (3, H, W) | None, "name": str}`` — the batch dict without the
+    batch axis; :func:`collate` stacks them. Missing files and folders raise
     ``FileNotFoundError`` naming them, when the dataset is built.
     """
 
@@ -132,7 +144,8 @@ class OmniMVSDataset(torch.utils.data.Dataset):
     GT_NAME = "{frame:05d}"
 
     def __init__(self, root, size=(160, 640), num_indices: int = 96, split=None, min_depth=None,
-                 require_gt: bool = False, phi_max_deg: float = 45.0):
+                 require_gt: bool = False, phi_max_deg: float = 45.0, protocol="omnimvs", max_frames=None):
+        self.protocol = resolve_protocol(protocol)
         self.root = os.path.abspath(os.fspath(root))
         if not os.path.isdir(self.root):
             raise FileNotFoundError(f"{self.root}: dataset folder not found")
@@ -156,6 +169,10 @@ class OmniMVSDataset(torch.utils.data.Dataset):
             if not os.path.isdir(folder):
                 raise FileNotFoundError(f"{folder}: image folder of camera {cid} not found")
         self.frames = self._frames(split, ds)
+        if max_frames is not None:
+            if not (isinstance(max_frames, int) and max_frames >= 1):
+                raise ValueError(f"max_frames: expected a positive integer, got {max_frames!r}")
+            self.frames = self.frames[:max_frames]
         if not self.frames:
             raise ValueError(f"{self.root}: no frames (split={split!r})")
         for f in self.frames:
@@ -177,6 +194,12 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         return os.path.join(self.root, self.img_fmt % (cam_id, frame))
 
     def _frames(self, split, ds) -> list:
+        if split is not None and not isinstance(split, (str, os.PathLike)):
+            try:
+                return [int(f) for f in split]
+            except (TypeError, ValueError):
+                raise ValueError(f"split: expected None, a split name, a list file or frame numbers, got {split!r}") \
+                    from None
         if split is None:
             if "start" in ds and "end" in ds:
                 return list(range(int(ds["start"]), int(ds["end"]) + 1, int(ds.get("step", 1))))
@@ -262,49 +285,21 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         return torch.stack(imgs).permute(0, 3, 1, 2).float().div_(255.0)
 
     def _ground_truth(self, frame: int):
-        import cv2
-
         path = self.gt_path(frame)
-        q_max = 1.0 / self.min_depth
         inv = read_inverse_depth(path)
         if path.lower().endswith(".png"):
-            inv = inv * (q_max / 65500.0)
-        inv = self._resample(inv, path)
-        # infinite-depth holes enclosed by finite depth are noise (official loader: a 5×5 binary
-        # closing whose erosion reads zeros past the border, so the two border rows are never
-        # holes); here the columns wrap around the 360° panorama instead of meeting a border
-        finite = (inv >= 1e-3).astype(np.uint8)
-        r, kernel = 2, np.ones((5, 5), np.uint8)
-        wrap = np.concatenate([finite[:, -2 * r:], finite, finite[:, :2 * r]], 1)
-        dilated = np.pad(cv2.dilate(wrap, kernel)[:, r:-r], ((r, r), (0, 0)))  # zeros past the rows
-        closed = cv2.erode(dilated, kernel)[r:-r, r:-r].astype(bool)
-        q = torch.from_numpy(inv.astype(np.float64))
-        index = inverse_depth_to_index(q, self.num_indices, self.min_depth)
-        valid = torch.isfinite(index) & (index >= 0) & (index <= self.num_indices - 1)
-        valid &= ~torch.from_numpy(closed & ~finite.astype(bool))
+            inv = inv * ((1.0 / self.min_depth) / 65500.0)
+        # the GT on the output grid as the protocol fits it (OmniMVS: a taller map centre-cropped);
+        # which of its pixels count is the protocol's to say (evaluate() asks it again)
+        q = self.protocol.fit(inv, self.size, self.phi_max_deg, where=path)
+        _, valid = self.protocol.ground_truth(q, self.size, self.num_indices, self.min_depth, self.phi_max_deg,
+                                              where=path)
+        # the index on the network's own hypotheses (q_0 = 0: index 0 is infinity), what the loss
+        # regresses and the normals are made from
+        index = inverse_depth_to_index(torch.from_numpy(q.astype(np.float64)), self.num_indices, self.min_depth)
         normals = normals_from_index(index[None], self.num_indices, self.min_depth,
                                      phi_max_deg=self.phi_max_deg)[0]
-        return index.float(), valid, normals.float()
-
-    def _resample(self, inv: np.ndarray, path: str) -> np.ndarray:
-        """GT rows/columns -> the output grid, nearest (inverse depth must not blend across
-        edges). The GT's latitude range follows from its shape (same angular step both ways:
-        ±45° at 160×640, ±90° at 320×640); the output row y looks at latitude
-        ``(y − (H−1)/2)/((H−1)/2)·φ_max`` (SPEC §1)."""
-        H, W = self.size
-        gh, gw = inv.shape
-        if (gh, gw) == (H, W) and abs(180.0 * gh / gw - self.phi_max_deg) < 1e-9:
-            return inv
-        gt_phi = 180.0 * gh / gw
-        if gt_phi + 1e-9 < self.phi_max_deg:
-            raise ValueError(f"{path}: ground truth {gh}x{gw} covers ±{gt_phi:g}°, less than the output's "
-                             f"±{self.phi_max_deg:g}°")
-        y = np.arange(H, dtype=np.float64)
-        lat = (y - (H - 1) / 2) / ((H - 1) / 2) * self.phi_max_deg if H > 1 else np.zeros(1)
-        rows = np.rint(lat / gt_phi * ((gh - 1) / 2) + (gh - 1) / 2).astype(np.int64).clip(0, gh - 1)
-        # lon(x) = (x − W/2)/(W/2)·π + π/2 on both grids: column x of W sits on column x·gw/W of gw
-        cols = np.rint(np.arange(W, dtype=np.float64) * gw / W).astype(np.int64) % gw
-        return inv[rows][:, cols]
+        return torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32)), index.float(), valid, normals.float()
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
@@ -313,10 +308,11 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         masks = self.masks()
         # zero outside the FoV, as the synthetic renderer (and the official loader) leave it
         images = self._images(frame).masked_fill_(masks[:, None], 0.0)
-        sample = {"images": images, "masks": masks, "gt_index": None, "valid": None,
+        sample = {"images": images, "masks": masks, "gt_inverse_depth": None, "gt_index": None, "valid": None,
                   "gt_normals": None, "name": f"{os.path.basename(self.root)}/{frame:05d}"}
         if self.gt_dir is not None:
-            sample["gt_index"], sample["valid"], sample["gt_normals"] = self._ground_truth(frame)
+            sample["gt_inverse_depth"], sample["gt_index"], sample["valid"], sample["gt_normals"] = \
+                self._ground_truth(frame)
         return sample
 
     def batches(self, batch_size: int, indices: Sequence[int] | None = None):
