@@ -49,7 +49,8 @@ _LAZY = {
 }
 _SUBMODULES = ("losses", "metrics", "reference", "kernels", "ops", "nn", "cameras", "geometry", "types",
                "synthetic", "data", "evaluate", "inference", "classical", "pictures", "export", "checkpoint",
-               "models", "train", "testing", "commands", "cli", "checks", "dtypes", "backend")
+               "models", "train", "testing", "commands", "cli", "checks", "dtypes", "backend", "protocol",
+               "packed_rig")
 
 __version__ = "0.1.0"
 
