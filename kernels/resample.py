@@ -39,8 +39,9 @@ from fastsweep import checks
 from fastsweep.kernels.tuning import INTERPRET, Tuned
 
 # Levels per launch: each level's code is unrolled into the kernel, so the cap bounds its size and
-# compile time; more levels are served by several launches (see the launchers).
-MAX_LEVELS = 4
+# compile time. Eight covers the network's five encoder levels (and deeper pyramids) in one
+# launch; more levels are served by several launches (see the launchers).
+MAX_LEVELS = 8
 
 
 # ---- taps, shared by the three kernels -------------------------------------------------------
@@ -238,6 +239,9 @@ def _bwd_level(
     px = (cols[:, None] - 1) * R + tl.where(kx >= RP, R, 0)[None, :] + k[None, :]
     ok = col_ok[:, None] & (k < R)[None, :]
     if WRAP:
+        # one column (Wi = 1) is its own left neighbour: its left block is its own block again,
+        # whose weights (1 − t_x) + t_x = 1 the own lanes already carry in full
+        ok = ok & ((kx >= RP) | (Wi > 1))[None, :]
         px = tl.where(px < 0, px + W, px)
     else:
         ok = ok & (px >= 0)
@@ -546,7 +550,7 @@ def resample_forward(volumes, index: torch.Tensor, reductions, wrap_x: bool = Tr
     """Launch the forward. volumes ``[(B, C_i, D_i, H/r_i, W/r_i)]`` fp16/bf16/fp32 (one dtype, any
     strides), index ``(B, H, W)`` fp16/bf16/fp32 -> ``(B, ΣC_i, H, W)`` contiguous, volumes' dtype.
 
-    One launch per :data:`MAX_LEVELS` levels (one for the usual pyramid of three or four).
+    One launch per :data:`MAX_LEVELS` (8) levels: one for the network's five.
 
     Traffic: writes the output once (ΣC_i·elem bytes per pixel), reads the index once and
     gathers 8 voxels per output element, of which only the distinct ones need leave DRAM: about

@@ -54,6 +54,10 @@ def _level_taps(shape, index: torch.Tensor, r: int, wrap_x: bool):
     return taps
 
 
+def _voxels(vol: torch.Tensor) -> int:
+    return vol.shape[2] * vol.shape[3] * vol.shape[4]
+
+
 def resample_forward(volumes: list[torch.Tensor], index: torch.Tensor, reductions: list[int],
                      wrap_x: bool = True) -> torch.Tensor:
     """volumes ``[(B, C_i, D_i, H/r_i, W/r_i)]``, index ``(B, H, W)`` -> ``(B, ΣC_i, H, W)``."""
@@ -62,7 +66,7 @@ def resample_forward(volumes: list[torch.Tensor], index: torch.Tensor, reduction
     for vol, r in zip(volumes, reductions):
         C = vol.shape[1]
         acc = checks.acc_dtype(vol)
-        flat = vol.reshape(B, C, -1).to(acc)
+        flat = vol.reshape(B, C, _voxels(vol)).to(acc)  # explicit sizes: B = 0 or C = 0 is an empty result
         out = flat.new_zeros((B, C, H * W))
         for idx, wgt, _ in _level_taps(vol.shape, index, r, wrap_x):
             out += flat.gather(2, idx[:, None].expand(B, C, -1)) * wgt[:, None].to(acc)
@@ -83,7 +87,7 @@ def resample_backward(grad: torch.Tensor, volumes: list[torch.Tensor], index: to
         C = vol.shape[1]
         g = grad[:, c0:c0 + C].reshape(B, C, H * W).to(acc)
         c0 += C
-        flat = vol.reshape(B, C, -1).to(acc)
+        flat = vol.reshape(B, C, _voxels(vol)).to(acc)
         gv = torch.zeros_like(flat)
         for idx, wgt, dwgt in _level_taps(vol.shape, index, r, wrap_x):
             e = idx[:, None].expand(B, C, -1)

@@ -119,6 +119,59 @@ def test_reference_nan_index_gives_nan_pixel():
     assert torch.isnan(out[0, :, 1, 2]).all() and torch.isnan(out).sum() == 2
 
 
+def test_reference_one_column_level_with_wrap_gradcheck():
+    """Issue 16, item 4 on the reference: with W_i = 1 and wrap_x the column's two taps are the
+    same voxel; the gradient is each pixel's once (gradcheck, and the explicit backward), the
+    weights of every pixel summing to one."""
+    B, D, H, W, r = 1, 8, 4, 4, 4
+    vol = torch.randn(B, 2, D // r, H // r, W // r, dtype=torch.float64, requires_grad=True)
+    idx = (torch.rand(B, H, W, dtype=torch.float64) * (D - 1.2) + 0.1).requires_grad_()
+    assert vol.shape[-1] == 1
+    assert torch.autograd.gradcheck(lambda v, i: fs.reference.resample([v], i, wrap_x=True), (vol, idx))
+    g = torch.randn(B, 2, H, W, dtype=torch.float64)
+    g_vols, _ = fs.reference.resample_backward(g, [vol.detach()], idx.detach(), [r], True)
+    assert torch.allclose(g_vols[0].sum((2, 3, 4)), g.sum((2, 3)), atol=1e-12)
+    auto = torch.autograd.grad(fs.resample([vol], idx, wrap_x=True), vol, g)[0]
+    assert torch.allclose(auto, g_vols[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("B,C,H", [(0, 2, 4), (1, 0, 4), (0, 0, 4), (1, 2, 0)])
+def test_zero_size_inputs_give_empty_results(B, C, H):
+    """Issue 16, item 13: B = 0, C = 0 (one level without channels) and H = 0 crashed the
+    reference ("cannot reshape tensor of 0 elements"); both the reference and the op (its CPU
+    path) return the empty result, and gradients of the inputs' shapes (zeros)."""
+    vols = [torch.randn(B, C, 4, H // 2, 4, dtype=torch.float64, requires_grad=True),
+            torch.randn(B, 1, 2, H // 4, 2, dtype=torch.float64, requires_grad=True)]
+    idx = (torch.rand(B, H, 8, dtype=torch.float64) * 3).requires_grad_()
+    for fn in (fs.reference.resample, fs.resample):
+        out = fn(vols, idx, reductions=[2, 4])
+        assert out.shape == (B, C + 1, H, 8)
+        grads = torch.autograd.grad((out * 2).sum(), vols + [idx], allow_unused=False)
+        for g, t in zip(grads, vols + [idx]):
+            assert g.shape == t.shape
+        if B and H:  # the channel-less level: the other level still reaches the index
+            assert grads[1].abs().sum() > 0 and torch.equal(out[:, C:], fs.reference.resample([vols[1]], idx))
+    g_vols, g_idx = fs.reference.resample_backward(torch.ones(B, C + 1, H, 8, dtype=torch.float64),
+                                                   [v.detach() for v in vols], idx.detach(), [2, 4])
+    assert [tuple(g.shape) for g in g_vols] == [tuple(v.shape) for v in vols] and g_idx.shape == idx.shape
+
+
+@requires_triton
+@pytest.mark.parametrize("B,C,H", [(0, 2, 4), (1, 0, 4), (1, 2, 0)])
+def test_triton_zero_size_inputs_give_empty_results(B, C, H):
+    from fastsweep.kernels import resample as K
+
+    vols = [torch.randn(B, C, 4, H // 2, 4, device=device()), torch.randn(B, 1, 2, H // 4, 2, device=device())]
+    idx = torch.rand(B, H, 8, device=device()) * 3
+    out = K.resample_forward(vols, idx, [2, 4])
+    assert out.shape == (B, C + 1, H, 8)
+    assert torch.equal(out.cpu(), fs.reference.resample(vols, idx, reductions=[2, 4]).cpu())
+    g_vols, g_idx = K.resample_backward(torch.ones_like(out), vols, idx, [2, 4])
+    r_vols, r_idx = fs.reference.resample_backward(torch.ones_like(out), vols, idx, [2, 4])
+    for a, b in zip(g_vols + [g_idx], r_vols + [r_idx]):
+        assert a.shape == b.shape and torch.allclose(a.cpu(), b.cpu(), atol=1e-5)
+
+
 # ---- the Triton kernels, under the interpreter on CPU (or on CUDA where there is one) ------------
 
 
@@ -275,20 +328,91 @@ def test_triton_wrap_columns_use_the_first_column():
     assert torch.allclose(clamped, torch.where(x < r, 1 - x / r, torch.zeros_like(x)).expand(H, W), atol=1e-6)
 
 
+def count_launches(monkeypatch):
+    """{kernel: launches} of the three tuned kernels, counted as they are called."""
+    from fastsweep.kernels import resample as K
+
+    counts = {"fwd": 0, "bwd": 0, "ig": 0}
+    for name in counts:
+        tuned = getattr(K, f"_{name}")
+
+        def launch(*a, _name=name, _real=tuned._launch, **k):
+            counts[_name] += 1
+            return _real(*a, **k)
+
+        monkeypatch.setattr(tuned, "_launch", launch)
+    return counts
+
+
+# Interpreter tiles for the one-launch tests: at the default small tiles a 32×32 panorama is
+# hundreds of interpreted programs per level (minutes); these keep it to seconds.
+_BIG_TILES = ({"BLOCK_P": 256, "BLOCK_C": 4}, {"BLOCK_PIX": 64, "BLOCK_C": 4, "BLOCK_D": 16, "BLOCK_Z": 32},
+              {"BLOCK_P": 256, "BLOCK_C": 4})
+
+
 @requires_triton
-def test_triton_more_levels_than_one_launch_takes(nan_scratch):
-    """Six levels: two launches of at most MAX_LEVELS, one output; gradients through both
+@pytest.mark.slow
+@pytest.mark.parametrize("levels,size", [
+    # the network's five encoder levels (2C, 4C, 4C, 4C, 8C at 1/2 ... 1/32), D = 32: the last is
+    # one voxel column (W_i = 1) and one depth
+    (((1, 2), (2, 4), (1, 8), (2, 16), (3, 32)), (32, 32, 32)),
+    # eight: MAX_LEVELS, on a small panorama
+    (((1, 1), (2, 2), (1, 4), (2, 1), (1, 2), (2, 4), (1, 1), (3, 2)), (8, 4, 8)),
+], ids=["5 levels to r=32", "8 levels"])
+def test_triton_five_and_eight_levels_in_one_launch(levels, size, monkeypatch, nan_scratch):
+    """Up to MAX_LEVELS = 8 levels go in one launch of each kernel (forward, volume gradients,
+    per-pixel index gradient) and match the reference; the five levels reach r = 32."""
+    from fastsweep.kernels import resample as K
+
+    assert len(levels) <= K.MAX_LEVELS == 8
+    D, H, W = size
+    vols = make_volumes(1, D, H, W, levels=levels, seed=25)
+    idx = smooth_index(1, H, W, D, seed=26).float().to(device())
+    counts = count_launches(monkeypatch)
+    fwd, bwd, ig = _BIG_TILES
+    with K._fwd.forcing(fwd), K._bwd.forcing(bwd), K._ig.forcing(ig):
+        check_forward(vols, idx, True)
+        assert counts == {"fwd": 1, "bwd": 0, "ig": 0}
+        check_backward(vols, idx, True, "separate")
+        assert counts == {"fwd": 1, "bwd": 1, "ig": 1}
+
+
+@requires_triton
+def test_triton_more_levels_than_one_launch_takes(monkeypatch, nan_scratch):
+    """Nine levels: two launches of at most MAX_LEVELS, one output; gradients through both
     index-gradient paths (the second launch accumulates)."""
     from fastsweep.kernels import resample as K
 
-    levels = ((1, 1), (2, 2), (1, 4), (2, 1), (1, 2), (2, 4))
+    levels = ((1, 1), (2, 2), (1, 4), (2, 1), (1, 2), (2, 4), (1, 1), (2, 2), (1, 4))
     assert len(levels) > K.MAX_LEVELS
     B, D, H, W = 1, 8, 4, 8
     vols = make_volumes(B, D, H, W, levels=levels, seed=9)
     idx = random_index(B, H, W, D, seed=10).float().to(device())
+    counts = count_launches(monkeypatch)
     check_forward(vols, idx, True)
+    assert counts["fwd"] == 2
     check_backward(vols, idx, True, "fused")
     check_backward(vols, idx, True, "separate")
+
+
+@requires_triton
+@pytest.mark.parametrize("mode", ["fused", "separate"])
+def test_triton_one_column_level_with_wrap(mode, nan_scratch):
+    """Issue 16, item 4: a level one voxel column wide (W_i = 1) with wrap_x is its own left
+    neighbour; the volume-gradient kernel counted each pixel twice there (every gradient 2×,
+    and the fused index gradient with it). Beside it a level of two columns, and the clamped case."""
+    from fastsweep.kernels import resample as K
+
+    B, D, H, W = 1, 8, 8, 4
+    vols = make_volumes(B, D, H, W, levels=((2, 4), (3, 2)), seed=27)
+    assert vols[0].shape[-1] == 1 and vols[1].shape[-1] == 2
+    idx = smooth_index(B, H, W, D, seed=28).float().to(device())
+    for wrap_x in (True, False):
+        check_forward(vols, idx, wrap_x)
+        g_vols, _ = check_backward(vols, idx, wrap_x, mode)
+        # every pixel's weights on a level sum to 1: the gradients of a level sum to the incoming one's
+        g = torch.randn(B, 5, H, W, generator=torch.Generator().manual_seed(1)).to(device())
+        assert torch.allclose(g_vols[0].sum((2, 3, 4)).cpu(), g[:, :2].sum((2, 3)).cpu(), atol=1e-4)
 
 
 @requires_triton

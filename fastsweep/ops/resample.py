@@ -146,7 +146,8 @@ class _Eager(torch.autograd.Function):
 
 def resample(volumes, index: Tensor, wrap_x: bool = True, reductions=None) -> Tensor:
     """Resample 3D-encoder volumes at the predicted index (trilinear, index space), every level
-    into one concatenated map.
+    into one concatenated map: on CUDA up to eight levels in one launch of each kernel (the
+    network's five encoder levels in one), more in launches of eight.
 
     Args:
         volumes: list of ``(B, C_i, D_i, H/r_i, W/r_i)`` tensors (one dtype: float32, float16 or
