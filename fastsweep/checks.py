@@ -179,3 +179,19 @@ def resample_args(volumes, index, reductions=None) -> tuple[list[torch.Tensor], 
         rs.append(r)
     same_device(index=index, **{f"volumes[{i}]": v for i, v in enumerate(volumes)})
     return list(volumes), index, rs
+
+
+def image_masks(masks, B: int, K: int, h: int, w: int, device=None) -> torch.Tensor:
+    """Invalid-pixel masks of K images ``(h, w)``: ``(K, h, w)`` or ``(B, K, h, w)`` bool, True =
+    invalid -> ``(1 or B, K, h, w)``; ``device``, when given, must be theirs."""
+    if not isinstance(masks, torch.Tensor) or masks.dtype != torch.bool:
+        got = masks.dtype if isinstance(masks, torch.Tensor) else type(masks).__name__
+        raise TypeError(f"masks: expected a bool tensor of shape ({K}, {h}, {w}) or ({B}, {K}, {h}, {w}) "
+                        f"(True = invalid), got {got}")
+    if masks.ndim == 3:
+        masks = masks[None]
+    if masks.ndim != 4 or tuple(masks.shape[1:]) != (K, h, w) or masks.shape[0] not in (1, B):
+        raise ValueError(f"masks: expected shape ({K}, {h}, {w}) or ({B}, {K}, {h}, {w}), got {_shape(masks)}")
+    if device is not None and masks.device != torch.device(device):
+        raise ValueError(f"masks: expected device {device} like images, got {masks.device}")
+    return masks

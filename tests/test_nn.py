@@ -1,9 +1,13 @@
-"""fastsweep.nn: the wrap-around convolutions, the normal head and OmniMVSNet, at tiny sizes
-(C = 2, D = 8, 32×64 output, 4 cameras of 48×50)."""
+"""fastsweep.nn: the wrap-around and transfer convolutions, the 3D blocks, the input
+standardisation, the normal head and OmniMVSNet — OmniMVS's layout checked tensor by tensor
+against the official network (hyu-cvlab/omnimvs-pytorch ``module/network.py``, read here as a
+list of names and shapes and a functional forward) — at a tiny size that keeps all five levels
+(C = 2, D = 32, 64×256 output: 1×2×8 at 1/32; 4 cameras of 48×50)."""
 
 import io
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
@@ -13,13 +17,16 @@ import fastsweep.nn.network as network_module
 import fastsweep.nn.resample as resample_module
 from conftest import tolerance_check
 from fastsweep import synthetic
-from fastsweep.nn import NormalHead, OmniMVSNet, OmniMVSOutput
+from fastsweep.checkpoint import load_checkpoint, load_model, save_checkpoint
+from fastsweep.models import convert_omnimvs, omnimvs_config
+from fastsweep.nn import NormalHead, OmniMVSNet, OmniMVSOutput, TransferConv, standardize_images
 from fastsweep.nn.heads import ray_frames
-from fastsweep.nn.layers import WrapConv2d, WrapConv3d, WrapConvTranspose3d
+from fastsweep.nn.layers import ConvTranspose3dBlock, SepConv3d, WrapConv2d, WrapConv3d, WrapConvTranspose3d
 
-SIZE = (32, 64)
-D = 8
+SIZE = (64, 256)
+D = 32
 C = 2
+GEOMETRY = ["sweep.cameras", "sweep.inverse_depths"]  # derived from the rig, not weights
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -61,6 +68,104 @@ def paper_loss(out, gt, lambda_n=1.0):
 
 def circular(x, p):
     return x.index_select(-1, torch.arange(-p, x.shape[-1] + p) % x.shape[-1])
+
+
+# ---- OmniMVS as its public code builds it (module/network.py, module/basic.py) ------------------
+# Every Conv2D/Conv3D/DeConv3D there is an nn.Conv* with bias, then (unless bn=False) a BatchNorm,
+# the residual (if given), ReLU (unless relu=False).
+
+
+def official_layout(C, in_channels=1, K=4):
+    """{name: shape} of every tensor of the official OmniMVSNet's state dict at CH = C."""
+    out = {}
+
+    def layer(name, shape, bn=True, transposed=False):
+        co = shape[1] if transposed else shape[0]
+        out[f"{name}.conv.weight"], out[f"{name}.conv.bias"] = shape, (co,)
+        if bn:
+            for t in ("weight", "bias", "running_mean", "running_var"):
+                out[f"{name}.bn.{t}"] = (co,)
+            out[f"{name}.bn.num_batches_tracked"] = ()
+
+    layer("feature_layers.layers.0", (C, in_channels, 5, 5))  # conv[1]: 5x5, stride 2
+    for i in range(1, 17):  # conv[2-17]: 3x3 (dilated 2, 3, 4 in the last six)
+        layer(f"feature_layers.layers.{i}", (C, C, 3, 3))
+    layer("feature_layers.layers.17", (C, C, 3, 3), bn=False)
+    layer("spherical_sweep.transfer_conv", (C, C, 3, 3), bn=False)
+    c2 = 2 * C  # CostCompute doubles CH first
+    layer("cost_computes.fusion", (c2, K * C, 3, 3, 3))
+    io_ = [(c2, c2)] * 3 + [(2 * c2, c2)] + [(2 * c2, 2 * c2)] * 8 + [(4 * c2, 2 * c2)] + [(4 * c2, 4 * c2)] * 2
+    for i, (co, ci) in enumerate(io_):
+        layer(f"cost_computes.convs.{i}", (co, ci, 3, 3, 3))
+    for i, (ci, co) in enumerate([(4 * c2, 2 * c2), (2 * c2, 2 * c2), (2 * c2, 2 * c2), (2 * c2, c2)], 1):
+        layer(f"cost_computes.deconv{i}", (ci, co, 3, 3, 3), transposed=True)
+    layer("cost_computes.deconv5", (c2, 1, 3, 3, 3), bn=False, transposed=True)
+    return out
+
+
+def official_state_dict(C, in_channels=1, seed=0, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    sd = {}
+    for name, shape in official_layout(C, in_channels).items():
+        if name.endswith("num_batches_tracked"):
+            sd[name] = torch.tensor(7)
+        elif name.endswith("running_var"):
+            sd[name] = torch.rand(shape, generator=g, dtype=dtype) + 0.5
+        else:
+            sd[name] = 0.3 * torch.randn(shape, generator=g, dtype=dtype)
+    return sd
+
+
+def _layer(sd, name, x, conv, bn=True, relu=True, residual=None, **kw):
+    y = conv(x, sd[f"{name}.conv.weight"], sd[f"{name}.conv.bias"], **kw)
+    if bn:
+        y = F.batch_norm(y, sd[f"{name}.bn.running_mean"], sd[f"{name}.bn.running_var"], sd[f"{name}.bn.weight"],
+                         sd[f"{name}.bn.bias"], training=False, eps=1e-5)
+    if residual is not None:
+        y = y + residual
+    return F.relu(y) if relu else y
+
+
+def official_features(sd, im):
+    """FeatureLayers.forward: layer 0, then pairs (i, i+1) with the pair's input as residual of i+1."""
+    L = "feature_layers.layers."
+    x = _layer(sd, L + "0", im, F.conv2d, stride=2, padding=2)
+    for i in range(1, 17, 2):
+        d = 1 if i < 11 else 2 + (i - 11) // 2
+        y = _layer(sd, L + str(i), x, F.conv2d, padding=d, dilation=d)
+        x = _layer(sd, L + str(i + 1), y, F.conv2d, residual=x, padding=d, dilation=d)
+    return _layer(sd, L + "17", x, F.conv2d, bn=False, relu=False, padding=1)
+
+
+def official_transfer(sd, S, K):
+    """SphericalSweep.forward's transfer_conv on each camera's (N/2, C, H, W) sweep; cameras
+    concatenated along channels and permuted to (K·C, N/2, H/2, W/2), as OmniMVSNet.forward does."""
+    per_cam = [_layer(sd, "spherical_sweep.transfer_conv", s.permute(1, 0, 2, 3), F.conv2d, bn=False, relu=False,
+                      stride=2, padding=1) for s in S[0].chunk(K, 0)]
+    return torch.cat(per_cam, 1).permute(1, 0, 2, 3)[None]
+
+
+def official_costs(sd, feats):
+    """CostCompute.forward."""
+    P = "cost_computes."
+
+    def conv(i, x, stride=1, residual=None):
+        return _layer(sd, f"{P}convs.{i}", x, F.conv3d, stride=stride, padding=1, residual=residual)
+
+    def deconv(i, x, residual=None, last=False):
+        return _layer(sd, f"{P}deconv{i}", x, F.conv_transpose3d, bn=not last, relu=not last, residual=residual,
+                      stride=2, padding=1, output_padding=1)
+
+    c = conv(0, _layer(sd, P + "fusion", feats, F.conv3d, padding=1))
+    skips = []
+    for k in range(5):
+        if k:
+            c = conv(3 * k, c, stride=2)
+        skips.append(conv(3 * k + 2, conv(3 * k + 1, c)))
+    u = skips[4]
+    for i, s in zip(range(1, 5), reversed(skips[:4])):
+        u = deconv(i, u, residual=s)
+    return deconv(5, u, last=True)
 
 
 # ---- building blocks ----------------------------------------------------------------------
@@ -115,19 +220,72 @@ def test_wrap_convolutions_under_bfloat16_autocast():
             assert torch.allclose(out.double(), ref, rtol=2e-2, atol=5e-2), (W, stride)
 
 
+@pytest.mark.parametrize("W", [6, 16])
+def test_transfer_conv_is_a_per_camera_per_sphere_conv2d(W):
+    """TransferConv on the camera-major volume = OmniMVS's Conv2d(C, C, 3, stride 2, padding 1)
+    on each camera's (N, C, H, W) sweep, with circular columns under wrap_x (the narrow-input
+    fallback at W = 6), forward and gradient; shapes as OmniMVS's weights."""
+    torch.manual_seed(0)
+    K, Cc, N, H = 3, 2, 4, 6
+    S = torch.randn(2, K * Cc, N, H, W, dtype=torch.float64)
+    for wrap in (False, True):
+        m = TransferConv(Cc, wrap_x=wrap).double()
+        assert m.weight.shape == (Cc, Cc, 3, 3) and m.bias.shape == (Cc,)
+        out = m(S)
+        assert out.shape == (2, K * Cc, N, H // 2, W // 2)
+        for b in range(2):
+            for k in range(K):
+                x = S[b, k * Cc:(k + 1) * Cc].transpose(0, 1)  # (N, C, H, W): spheres as a batch
+                ref = (F.conv2d(circular(x, 1), m.weight, m.bias, 2, (1, 0)) if wrap
+                       else F.conv2d(x, m.weight, m.bias, 2, 1))
+                assert torch.allclose(out[b, k * Cc:(k + 1) * Cc].transpose(0, 1), ref, rtol=0, atol=1e-12), (wrap, b, k)
+        assert torch.autograd.gradcheck(m, (S[:1, :, :2].clone().requires_grad_(),))
+    with pytest.raises(ValueError, match=r"S: expected a swept volume \(B, K·2"):
+        TransferConv(2)(torch.randn(1, 3, 2, 4, 4))
+
+
+def test_separable_block_has_17_taps_along_the_hypotheses():
+    """SepConv3d's long kernel runs along D (the hypotheses), its 3×3 over (H, W): a single voxel
+    reaches ±8 depths and ±1 row and column (columns across the seam), nothing further; the
+    stride-2 block lands input 2j on output j. BatchNorm in eval with unit statistics, so ELU(0)
+    = 0 keeps the support."""
+    torch.manual_seed(0)
+    blk = SepConv3d(2, 3).double().eval()
+    assert blk.spatial.weight.shape == (3, 2, 1, 3, 3) and blk.depth.weight.shape == (3, 3, 17, 1, 1)
+    x = torch.zeros(1, 2, 24, 5, 8, dtype=torch.float64)
+    x[0, :, 12, 2, 0] = 1.0
+    with torch.no_grad():
+        y = blk(x).abs().sum(1)[0]
+    nz = y.nonzero()
+    assert set(nz[:, 0].tolist()) == set(range(4, 21))  # depths 12 ± 8
+    assert set(nz[:, 1].tolist()) == {1, 2, 3} and set(nz[:, 2].tolist()) == {7, 0, 1}  # x wraps
+    y2 = blk(x)
+    r = blk(x, residual=torch.ones_like(y2))
+    assert torch.allclose(r, F.elu(blk.bn2(blk.depth(F.elu(blk.bn1(blk.spatial(x))))) + 1))
+    down = SepConv3d(2, 2, stride=2).double().eval()
+    assert down(x).shape == (1, 2, 12, 3, 4)
+    last = ConvTranspose3dBlock(4, 1, norm_act=False)
+    assert last.bn is None and last.conv.bias is not None
+
+
 def test_hourglass_commutes_with_panorama_rotation():
-    """Columns wrap at every level: rotating the swept volume by 8 columns (a whole column of the
-    deepest level) rotates the responses by 16 and every level by its share — no seam."""
+    """Columns wrap at every level of the paper's variant: rotating the swept volume by 16 columns
+    (one column of the deepest level, 1/16 of the volume) rotates the responses by 32 and every
+    level by its share — no seam. OmniMVS's variant zero-pads: the rotation shows."""
     torch.manual_seed(0)
     hg = network_module.Hourglass3d(8, C).double().eval()
     S = torch.randn(1, 8, D // 2, SIZE[0] // 2, SIZE[1] // 2, dtype=torch.float64)
-    V, levels = hg(S)
-    V2, levels2 = hg(torch.roll(S, 8, dims=-1))
+    with torch.no_grad():
+        V, levels = hg(S)
+        V2, levels2 = hg(torch.roll(S, 16, dims=-1))
     assert V.shape == (1, D, *SIZE)
-    assert torch.allclose(V2, torch.roll(V, 16, dims=-1), atol=1e-10)
-    for r, a, b in zip((2, 4, 8), levels, levels2):
-        assert a.shape[2:] == (D // r, SIZE[0] // r, SIZE[1] // r)
-        assert torch.allclose(b, torch.roll(a, 16 // r, dims=-1), atol=1e-10)
+    assert torch.allclose(V2, torch.roll(V, 32, dims=-1), atol=1e-10)
+    for r, c, a, b in zip((2, 4, 8, 16, 32), (2, 4, 4, 4, 8), levels, levels2):
+        assert a.shape[1:] == (c * C, D // r, SIZE[0] // r, SIZE[1] // r)
+        assert torch.allclose(b, torch.roll(a, 32 // r, dims=-1), atol=1e-10)
+    zero = network_module.Hourglass3d(8, C, variant="omnimvs", wrap_x=False).double().eval()
+    with torch.no_grad():
+        assert not torch.allclose(zero(torch.roll(S, 16, dims=-1))[0], torch.roll(zero(S)[0], 32, dims=-1), atol=1e-6)
 
 
 def test_ray_frames_and_normal_head():
@@ -156,12 +314,154 @@ def test_ray_frames_and_normal_head():
         head(x[:, :5], idx)
 
 
+# ---- the input ----------------------------------------------------------------------------
+
+
+def test_standardize_images_as_omnimvs():
+    """OmniMVS's normalizeImage per image (np.nanmean / np.nanstd over the valid pixels, invalid
+    pixels 0) after rgb2gray's channel mean; colour keeps each channel; grey repeats to three."""
+    g = torch.Generator().manual_seed(0)
+    images = torch.rand(2, 3, 3, 7, 9, generator=g, dtype=torch.float64) * 0.6 + 0.2
+    masks = torch.rand(2, 3, 7, 9, generator=g) < 0.3
+    grey = standardize_images(images, masks)
+    colour = standardize_images(images, masks, channels=3)
+    assert grey.shape == (2, 3, 1, 7, 9) and colour.shape == (2, 3, 3, 7, 9) and grey.dtype == torch.float64
+    def omnimvs(a, m):
+        a = a.numpy().copy()
+        a[m.numpy()] = np.nan
+        return np.nan_to_num((a - np.nanmean(a)) / np.nanstd(a), nan=0.0)
+
+    for b in range(2):
+        for k in range(3):
+            m = masks[b, k]
+            assert np.allclose(grey[b, k, 0].numpy(), omnimvs(images[b, k].mean(0), m), atol=1e-12), (b, k)
+            for c in range(3):
+                assert np.allclose(colour[b, k, c].numpy(), omnimvs(images[b, k, c], m), atol=1e-12), (b, k, c)
+    # scale-free; no masks = every pixel; a constant image and one without valid pixels give 0
+    assert torch.allclose(standardize_images(3 * images - 1, masks), grey, atol=1e-12)
+    full = standardize_images(images)
+    assert torch.allclose(full.mean((-2, -1)), torch.zeros(2, 3, 1, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(full.std((-2, -1), unbiased=False), torch.ones(2, 3, 1, dtype=torch.float64))
+    flat = images.clone()
+    flat[0, 1] = 0.4
+    all_out = masks.clone()
+    all_out[1, 2] = True
+    z = standardize_images(flat, all_out)
+    assert torch.equal(z[0, 1], torch.zeros_like(z[0, 1])) and torch.equal(z[1, 2], torch.zeros_like(z[1, 2]))
+    assert torch.isfinite(z).all()
+    assert torch.allclose(standardize_images(images[:, :, :1], masks, channels=3),
+                          standardize_images(images[:, :, :1], masks).expand(-1, -1, 3, -1, -1))
+    assert standardize_images(images.half(), masks).dtype == torch.float32
+    with pytest.raises(ValueError, match="channels"):
+        standardize_images(images, channels=2)
+    with pytest.raises(ValueError, match=r"images: expected shape \(B, K, 1 or 3, h, w\)"):
+        standardize_images(images[:, :, :2])
+    with pytest.raises(TypeError, match="masks"):
+        standardize_images(images, masks.float())
+    with pytest.raises(ValueError, match="masks"):
+        standardize_images(images, masks[:, :2])
+
+
+# ---- OmniMVS's parameters, layer for layer --------------------------------------------------
+
+OMNIMVS_PARAMETERS = {4: 171_721, 8: 683_857, 16: 2_729_377, 32: 10_905_409}  # 0.17 M, 0.68 M, 2.73 M, 10.9 M
+PARTS = {"features": "feature_layers.", "transfer": "spherical_sweep.", "hourglass": "cost_computes."}
+
+
+def _count(layout, prefix):
+    return sum(math.prod(s) for n, s in layout.items() if n.startswith(prefix) and ".running_" not in n
+               and not n.endswith("num_batches_tracked"))
+
+
+def test_parameter_counts_equal_omnimvs_per_part(frame, capsys):
+    """variant="omnimvs" has OmniMVS's parameters at C = 4/8/16/32, part by part (the feature
+    layers, the transfer convolution, the cost computation), tensor by tensor through the
+    converter; the totals are the issue's 0.17 / 0.68 / 2.73 / 10.9 M. The paper's separable
+    network's counts are printed beside them."""
+    rig = frame[0]
+    rows = []
+    for c, total in OMNIMVS_PARAMETERS.items():
+        layout = official_layout(c)
+        assert sum(_count(layout, p) for p in PARTS.values()) == total
+        net = make_net(rig, base_channels=c, variant="omnimvs")
+        assert net.normal_head is None
+        for part, prefix in PARTS.items():
+            assert sum(p.numel() for p in getattr(net, part).parameters()) == _count(layout, prefix), (c, part)
+        assert sum(p.numel() for p in net.parameters()) == total
+        # layer for layer: every official tensor has a fastsweep tensor of its shape, none left over
+        sd = {n: torch.zeros(s) for n, s in layout.items()}
+        missing, unexpected = net.load_state_dict(convert_omnimvs(sd), strict=False)
+        assert missing == GEOMETRY and unexpected == []
+        paper = make_net(rig, base_channels=c, normals=True)
+        rows.append((c, total, {part: sum(p.numel() for p in getattr(paper, part).parameters())
+                                for part in ("features", "transfer", "hourglass", "normal_head")}))
+    assert [round(t / 1e6, 2) for _, t, _ in rows[:3]] == [0.17, 0.68, 2.73] and round(rows[3][1] / 1e6, 1) == 10.9
+    with capsys.disabled():
+        for c, total, parts in rows:
+            print(f"\nC={c}: OmniMVS {total:,} parameters; the paper's separable network {sum(parts.values()):,} "
+                  f"({', '.join(f'{k} {v:,}' for k, v in parts.items())})", end="")
+        print()
+
+
+def test_convert_omnimvs_loads_every_official_tensor(frame):
+    """Each official tensor lands, unchanged, in exactly one fastsweep tensor of its shape; the
+    DataParallel prefix and run_test_omnimvs.py's snapshot are understood; wrong input is named."""
+    rig = frame[0]
+    sd = official_state_dict(C)
+    out = convert_omnimvs(sd)
+    assert len(out) == len(sd) and len({id(v) for v in out.values()}) == len(sd)
+    assert sorted(id(v) for v in out.values()) == sorted(id(v) for v in sd.values())
+    cfg = omnimvs_config(sd)
+    assert cfg == {"variant": "omnimvs", "base_channels": C, "in_channels": 1}
+    net = make_net(rig, **cfg)
+    missing, unexpected = net.load_state_dict(out, strict=False)
+    assert missing == GEOMETRY and unexpected == []
+    state = net.state_dict()
+    for k, v in out.items():
+        assert torch.equal(state[k], v), k
+    wrapped = {"CH": C, "net_state_dict": {f"module.{k}": v for k, v in sd.items()}}
+    assert all(torch.equal(a, b) for a, b in zip(convert_omnimvs(wrapped).values(), out.values()))
+    rgb = official_state_dict(C, in_channels=3)
+    assert omnimvs_config(rgb)["in_channels"] == 3 and convert_omnimvs(rgb)["features.stem.0.weight"].shape[1] == 3
+    with pytest.raises(ValueError, match=r"cost_computes.convs.15.conv.weight: not a tensor of OmniMVS's network"):
+        convert_omnimvs({**sd, "cost_computes.convs.15.conv.weight": torch.zeros(1)})
+    with pytest.raises(ValueError, match=r"cost_computes.deconv2.conv.weight: expected shape"):
+        convert_omnimvs({**sd, "cost_computes.deconv2.conv.weight": torch.zeros(8, 4, 3, 3, 3)})
+    with pytest.raises(ValueError, match=r"cost_computes.deconv5.conv.bias is missing"):
+        convert_omnimvs({k: v for k, v in sd.items() if k != "cost_computes.deconv5.conv.bias"})
+    with pytest.raises(ValueError, match="not OmniMVS's network"):
+        convert_omnimvs({"conv.weight": torch.zeros(1)})
+
+
+def test_converted_weights_compute_what_omnimvs_computes(frame):
+    """With converted weights (eval, float64), fastsweep's feature extractor, transfer convolution
+    and hourglass give what OmniMVS's forward gives on the same inputs, computed here from the
+    official tensors by their names alone."""
+    rig = frame[0]
+    sd = official_state_dict(C, dtype=torch.float64, seed=3)
+    net = make_net(rig, variant="omnimvs").double().eval()
+    net.load_state_dict(convert_omnimvs(sd), strict=False)
+    g = torch.Generator().manual_seed(4)
+    im = torch.randn(2, 1, 48, 50, generator=g, dtype=torch.float64)
+    S_full = torch.randn(1, 4 * C, 4, 16, 32, generator=g, dtype=torch.float64)
+    S = torch.randn(1, 4 * C, D // 2, 16, 32, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        assert torch.allclose(net.features(im), official_features(sd, im), atol=1e-10)
+        assert torch.allclose(net.transfer(S_full), official_transfer(sd, S_full, 4), atol=1e-10)
+        V, _ = net.hourglass(S)
+        ref = official_costs(sd, S)
+        assert V.shape == ref.shape[:1] + ref.shape[2:]
+        assert torch.allclose(V, ref[:, 0], atol=1e-9)
+
+
 # ---- the network --------------------------------------------------------------------------
 
 
 def test_outputs_shapes_ranges_and_modes(frame):
     rig, images, masks, _ = frame
     net = make_net(rig)
+    assert net.config["arch"] == network_module.ARCH_VERSION and net.config["variant"] == "paper"
+    assert net.in_channels == 1 and net.wrap_x and net.transfer is not None
     x = batch(images)
     out = net(x, masks)
     assert isinstance(out, OmniMVSOutput)
@@ -174,26 +474,63 @@ def test_outputs_shapes_ranges_and_modes(frame):
     assert out.prob_at_index.min() >= 0 and out.prob_at_index.max() <= 1
     assert out.normals.shape == (2, 3, *SIZE) and out.normals.dtype == torch.float32
     assert torch.allclose(out.normals.norm(dim=1), torch.ones(2, *SIZE), atol=1e-5)
-    # the rig's valid masks vs none: invalid pixels change the features
-    assert not torch.allclose(net(x).index, out.index)
+    net.eval()
+    ref = net(x, masks)
+    # the valid masks decide the standardisation: none changes the result
+    assert not torch.allclose(net(x).index, ref.index)
     # (B, K, h, w) masks equal broadcast (K, h, w) ones
-    assert torch.equal(net.eval()(x, masks.expand(2, *masks.shape)).index, net(x, masks).index)
+    assert torch.equal(net(x, masks.expand(2, *masks.shape)).index, ref.index)
+    # grey input: colour images are averaged to grey; a grey image is the same input; any scale
+    assert torch.allclose(net(x.mean(2, keepdim=True), masks).index, ref.index, atol=1e-5)
+    assert torch.allclose(net(255 * x.double(), masks).index, ref.index, atol=1e-4)
     # eval: no normals unless asked; asked, they come
-    assert net(x, masks).normals is None
+    assert ref.normals is None
     assert net(x, masks, normals=True).normals.shape == (2, 3, *SIZE)
     assert net.train()(x, masks, normals=False).normals is None
-    # any float dtype of images; the net normalises inside
-    net.eval()
-    assert torch.allclose(net(x.double()).index, net(x).index, atol=1e-6)
+
+
+def test_colour_input_and_direct_half_resolution_sweep(frame):
+    """in_channels=3 reads colour (grey is not the same input any more); transfer=False sweeps
+    straight at (H/2, W/2): no transfer weights, a quarter of the sweep's samples, same shapes."""
+    rig, images, masks, _ = frame
+    colour = make_net(rig, in_channels=3, normals=False)  # training mode: batch statistics, outputs far apart
+    assert colour.features.stem[0].weight.shape[1] == 3
+    out = colour(images, masks)
+    assert out.index.shape == (1, *SIZE)
+    assert not torch.allclose(colour(images.mean(2, keepdim=True), masks).index, out.index, rtol=0, atol=1e-2)
+    direct = make_net(rig, transfer=False, normals=False)
+    assert direct.transfer is None and direct.sweep.size == (SIZE[0] // 2, SIZE[1] // 2)
+    full = make_net(rig, normals=False)
+    assert full.sweep.size == SIZE
+    n_transfer = sum(p.numel() for p in full.transfer.parameters())
+    assert sum(p.numel() for p in direct.parameters()) + n_transfer == sum(p.numel() for p in full.parameters())
+    assert direct.eval()(images, masks).index.shape == (1, *SIZE)
+    rebuilt = OmniMVSNet(rig, **direct.config)
+    assert rebuilt.transfer is None and rebuilt.config == direct.config
+
+
+def test_omnimvs_variant_defaults(frame):
+    """variant="omnimvs" is OmniMVS: ReLU and 3×3×3 blocks, zero padding, no normal head, grey
+    input; it runs through the same ops."""
+    rig, images, masks, _ = frame
+    net = make_net(rig, variant="omnimvs")
+    assert net.config["wrap_x"] is False and net.normals is False and net.in_channels == 1
+    assert net.hourglass.fusion.conv.weight.shape == (2 * C, 4 * C, 3, 3, 3) and not net.transfer.wrap_x
+    out = net.eval()(images, masks)
+    assert out.normals is None and out.index.shape == (1, *SIZE) and torch.isfinite(out.index).all()
+    with pytest.raises(ValueError, match="normals"):
+        net(images, masks, normals=True)
 
 
 def test_bad_inputs(frame):
     rig, images, masks, _ = frame
     net = make_net(rig, normals=False)
-    with pytest.raises(ValueError, match=r"images: expected shape \(B, 4, 3, 48, 50\)"):
+    with pytest.raises(ValueError, match=r"images: expected shape \(B, 4, 1 or 3, 48, 50\)"):
         net(images[:, :3])
     with pytest.raises(ValueError, match="images"):
         net(images[..., :49])
+    with pytest.raises(ValueError, match="images"):
+        net(images[:, :, :2])
     with pytest.raises(TypeError, match="images"):
         net((images * 255).to(torch.uint8))
     with pytest.raises(TypeError, match="masks"):
@@ -202,12 +539,18 @@ def test_bad_inputs(frame):
         net(images, masks[:3])
     with pytest.raises(ValueError, match="normals"):
         net(images, normals=True)
-    with pytest.raises(ValueError, match="num_indices"):
-        make_net(rig, num_indices=12)
-    with pytest.raises(ValueError, match="size"):
-        make_net(rig, size=(30, 64))
+    with pytest.raises(ValueError, match="num_indices: expected a positive multiple of 32"):
+        make_net(rig, num_indices=48)
+    with pytest.raises(ValueError, match="size: expected"):
+        make_net(rig, size=(32, 48))
     with pytest.raises(ValueError, match="ops"):
         make_net(rig, ops="triton")
+    with pytest.raises(ValueError, match="variant"):
+        make_net(rig, variant="omnimvs+")
+    with pytest.raises(ValueError, match="in_channels"):
+        make_net(rig, in_channels=2)
+    with pytest.raises(ValueError, match="arch: this fastsweep builds network layout 2"):
+        make_net(rig, arch=1)
     with pytest.raises(ValueError, match="min_depth"):
         make_net(fs.Rig(rig.cameras, rig.poses))
 
@@ -219,7 +562,7 @@ def test_fused_and_reference_agree(frame):
     interpreter take minutes at network sizes; they are tested op by op, and the whole network
     with them in bench/bench_network.py on the GPU.)"""
     rig, images, masks, gt = frame
-    x = batch(images)
+    x = images
     fused = make_net(rig)
     ref = make_net(rig, seed=1, ops="reference")
     ref.load_state_dict(fused.state_dict())
@@ -249,31 +592,32 @@ def test_gradients_reach_every_parameter(frame):
         assert torch.isfinite(p.grad).all() and p.grad.abs().max() > 0, name
 
 
-def test_no_normals_builds_no_head_and_runs_no_resampling(frame, monkeypatch):
+def test_normal_head_reads_five_levels_in_one_call_and_no_normals_runs_none(frame, monkeypatch):
     rig, images, masks, gt = frame
     calls = []
 
     def counting(fn):
-        def wrapped(*a, **k):
-            calls.append(fn)
-            return fn(*a, **k)
+        def wrapped(volumes, *a, **k):
+            calls.append([tuple(v.shape) for v in volumes])
+            return fn(volumes, *a, **k)
         return wrapped
 
     monkeypatch.setattr(resample_module, "resample", counting(resample_module.resample))
     monkeypatch.setattr(network_module, "_ref_resample", counting(network_module._ref_resample))
-    x = batch(images)
     for ops in ("fused", "reference"):
         headless = make_net(rig, normals=False, ops=ops)
         assert headless.normal_head is None and headless.resampler is None
         assert not any(n.startswith(("normal_head", "resampler")) for n, _ in headless.named_parameters())
-        out = headless(x, masks)
+        out = headless(images, masks)
         assert out.normals is None and len(calls) == 0
         paper_loss(out, gt).backward()
         full = make_net(rig, ops=ops)
-        full.eval()(x, masks)  # eval without normals asked: no resampling either
+        assert full.normal_head.in_channels == 22 * C
+        full.eval()(images, masks)  # eval without normals asked: no resampling either
         assert len(calls) == 0
-        full.train()(x, masks)  # the counter does count
-        assert len(calls) == 1
+        full.train()(images, masks)  # the counter does count: one call with all five levels
+        assert calls == [[(1, c * C, D // r, SIZE[0] // r, SIZE[1] // r)
+                          for c, r in zip((2, 4, 4, 4, 8), (2, 4, 8, 16, 32))]]
         calls.clear()
         # a checkpoint trained with the head deploys without it
         missing, unexpected = headless.load_state_dict(full.state_dict(), strict=False)
@@ -301,31 +645,46 @@ def test_state_dict_round_trip(frame):
     assert not torch.equal(make_net(rig, seed=5).eval()(x, masks).index, net(x, masks).index)
 
 
+def test_checkpoint_of_another_layout_is_refused_by_name(frame, tmp_path):
+    """A checkpoint without the layout version (fastsweep <= 0.1.0's three-level network) or of
+    another one is refused in one line naming the file, before any weight is loaded."""
+    rig = frame[0]
+    path = save_checkpoint(tmp_path / "new.pt", make_net(rig, normals=False), step=3)
+    net, ckpt = load_model(path)
+    assert ckpt["model"]["arch"] == network_module.ARCH_VERSION and not net.training
+    old = torch.load(path, weights_only=True)
+    del old["model"]["arch"]
+    torch.save(old, tmp_path / "old.pt")
+    for fn in (load_model, load_checkpoint):
+        with pytest.raises(ValueError, match=r"old\.pt: a checkpoint of network layout 1 .*retrain it"):
+            fn(tmp_path / "old.pt")
+
+
 def test_sgd_steps_lower_the_loss(frame):
     """The paper's recipe (SGD, lr 0.003, L_conf + λ_n·L_normal) on one synthetic frame."""
     rig, images, masks, gt = frame
     net = make_net(rig)
     opt = torch.optim.SGD(net.parameters(), lr=0.003)
     losses = []
-    for _ in range(8):
+    for _ in range(6):
         loss = paper_loss(net(images, masks), gt)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert losses[-1] < 0.95 * losses[0], losses
-    assert sum(b < a for a, b in zip(losses, losses[1:])) >= 5, losses
+    # lr 0.003 moves a fresh network slowly: every step must lower the loss, 1 % over five
+    assert all(b < a for a, b in zip(losses, losses[1:])), losses
+    assert losses[-1] < 0.99 * losses[0], losses
 
 
 def test_checkpoint_gives_the_same_gradients(frame):
     rig, images, masks, gt = frame
-    x = batch(images)
     plain = make_net(rig)
     ckpt = make_net(rig, seed=3, checkpoint=True)
     ckpt.load_state_dict(plain.state_dict())
     results = []
     for net in (plain, ckpt):
-        out = net(x, masks)
+        out = net(images, masks)
         grads = torch.autograd.grad(paper_loss(out, gt), list(net.parameters()))
         results.append((out, grads))
     for a, b in zip(results[0][0], results[1][0]):
@@ -336,16 +695,16 @@ def test_checkpoint_gives_the_same_gradients(frame):
 
 def test_compile_fullgraph(frame):
     """The whole network, forward and backward, in one graph (the ops' fake kernels and
-    registered backwards); aot_eager keeps the CPU compile short (inductor is timed on the GPU)."""
+    registered backwards, the standardisation); aot_eager keeps the CPU compile short (inductor
+    is timed on the GPU)."""
     rig, images, masks, gt = frame
-    x = batch(images)
     net = make_net(rig)
     eager = make_net(rig, seed=4)
     eager.load_state_dict(net.state_dict())
     compiled = torch.compile(net, fullgraph=True, backend="aot_eager")
-    out_c = compiled(x, masks)
+    out_c = compiled(images, masks)
     g_c = torch.autograd.grad(paper_loss(out_c, gt), list(net.parameters()))
-    out_e = eager(x, masks)
+    out_e = eager(images, masks)
     g_e = torch.autograd.grad(paper_loss(out_e, gt), list(eager.parameters()))
     for name, a, b in zip(OmniMVSOutput._fields, out_c, out_e):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), name
@@ -356,8 +715,9 @@ def test_compile_fullgraph(frame):
 def test_autocast_bfloat16(frame):
     rig, images, masks, gt = frame
     net = make_net(rig)
+    x = batch(images)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        out = net(batch(images), masks)
+        out = net(x, masks)
         loss = paper_loss(out, gt)
     loss.backward()
     assert out.index.dtype == torch.float32 and out.normals.dtype == torch.float32
@@ -366,5 +726,51 @@ def test_autocast_bfloat16(frame):
     assert torch.allclose(out.normals.norm(dim=1), torch.ones(2, *SIZE), atol=1e-5)
     assert all(torch.isfinite(p.grad).all() for p in net.parameters())
     with torch.no_grad():
-        full = net(batch(images), masks)
+        full = net(x, masks)
     assert (out.index - full.index).abs().mean() < 0.1 * (D - 1)  # the same network, at bfloat16 precision
+
+
+# ---- issue 16 -------------------------------------------------------------------------------
+
+
+def test_casting_the_network_keeps_its_sampling_geometry(frame):
+    """Issue 16, item 2: after .bfloat16() the reference network sampled a bfloat16-rounded grid
+    (up to half a feature pixel off) while the fused one kept float64 geometry. Geometry stays
+    float64 (the grid float32) under casts, so both sweep the same volume and agree."""
+    rig, images, masks, _ = frame
+    fused = make_net(rig, normals=False)
+    ref = make_net(rig, seed=1, normals=False, ops="reference")
+    ref.load_state_dict(fused.state_dict())
+    grid32 = fused.sweep.grid().clone()
+    for net in (fused, ref):
+        net.bfloat16().eval()
+        assert net.sweep.cameras.dtype == torch.float64 and net.sweep.inverse_depths.dtype == torch.float64
+        assert net.sweep.grid().dtype == torch.float32
+        assert torch.equal(net.sweep.grid().nan_to_num(), grid32.nan_to_num())
+    x = images.bfloat16()
+    a, b = fused(x, masks), ref(x, masks)
+    for name, u, v in zip(OmniMVSOutput._fields[:5], a, b):
+        assert torch.equal(u, v), name
+
+
+def test_inference_mode_after_loading(frame, tmp_path):
+    """Issue 16, item 12: a loaded network run under torch.inference_mode() (its CPU sweep grid
+    then cached as an inference tensor), and one loaded under inference_mode (buffers without
+    version counters), both run; the first then still trains (its grid is an ordinary tensor)."""
+    rig, images, masks, gt = frame
+    path = save_checkpoint(tmp_path / "m.pt", make_net(rig), step=1)
+    net, _ = load_model(path)
+    with torch.no_grad():
+        want = net(images, masks).index
+    net, _ = load_model(path)
+    with torch.inference_mode():
+        got = net(images, masks).index
+    assert torch.equal(got, want)
+    net.train()
+    paper_loss(net(images, masks, normals=True), gt).backward()
+    assert all(p.grad is not None for p in net.parameters())
+    with torch.inference_mode():
+        loaded, _ = load_model(path)
+        assert loaded.sweep.cameras.is_inference()
+        assert torch.equal(loaded(images, masks).index, want)
+        assert torch.equal(loaded(images, masks).index, want)

@@ -1,5 +1,6 @@
 """Building blocks of :class:`~fastsweep.nn.OmniMVSNet`: convolutions whose columns wrap around
-(the equirect panorama is 360°), the separable 3D convolutions, the 2D residual block.
+(the equirect panorama is 360°), the transfer convolution, the 3D blocks of both variants (the
+paper's separable ELU blocks, OmniMVS's 3×3×3 ReLU blocks), the 2D residual block.
 
 Wrap-around along x without a padded copy: the convolution runs with zero padding along x (the
 native cuDNN path), then the few border columns whose taps cross the seam are recomputed from a
@@ -11,11 +12,14 @@ one transient copy of the output's gradient in the backward (autograd's ``CopySl
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "SepConv3d", "SepConvTranspose3d", "ResBlock2d"]
+__all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "TransferConv", "SepConv3d", "SepConvTranspose3d",
+           "Conv3dBlock", "ConvTranspose3dBlock", "ResBlock2d"]
 
 
 def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Tensor:
@@ -34,6 +38,18 @@ def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Te
         slab = torch.cat([x[..., s * (jr - 1) - p:], x[..., :s * (Wo - 1) - p + kw - W]], -1)
         out[..., jr:] = conv(slab)[..., 1:]
     return out
+
+
+def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor:
+    """A convolution of ``x`` whose last axis wraps around: ``padded(t)`` is it with zero padding p
+    along x, ``unpadded_x(t)`` without padding along x (kernel width kw, stride s)."""
+    if p == 0:
+        return padded(x)
+    W = x.shape[-1]
+    if W < 2 * kw + 2 * s:
+        # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
+        return unpadded_x(x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W))
+    return _fix_conv_edges(padded(x), x, unpadded_x, kw, s, p)
 
 
 class _WrapConv:
@@ -61,14 +77,10 @@ class _WrapConv:
         return type(self)._functional(t, self.weight, self.bias, self.stride, pad, self.dilation, self.groups)
 
     def forward(self, x: Tensor) -> Tensor:
-        kw, s, p = self.kernel_size[-1], self.stride[-1], self.padding[-1]
-        if not self.wrap_x or p == 0:
+        if not self.wrap_x:
             return self._conv_forward(x, self.weight, self.bias)
-        W = x.shape[-1]
-        if W < 2 * kw + 2 * s:
-            # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
-            return self._unpadded_x(x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W))
-        return _fix_conv_edges(self._conv_forward(x, self.weight, self.bias), x, self._unpadded_x, kw, s, p)
+        return _wrap_conv(x, lambda t: self._conv_forward(t, self.weight, self.bias), self._unpadded_x,
+                          self.kernel_size[-1], self.stride[-1], self.padding[-1])
 
 
 class WrapConv2d(_WrapConv, nn.Conv2d):
@@ -120,9 +132,60 @@ class WrapConvTranspose3d(nn.ConvTranspose3d):
         return out
 
 
+class TransferConv(nn.Module):
+    """OmniMVS's transfer convolution: a learned 3×3 stride-2 convolution C -> C (with bias, no
+    normalisation or activation), shared by the cameras and applied to every sphere of the
+    full-resolution sweep on its own: ``(D/2, H, W)`` -> ``(D/2, H/2, W/2)`` per camera.
+
+    ``weight (C, C, 3, 3)`` and ``bias (C,)`` have the shapes of OmniMVS's
+    ``spherical_sweep.transfer_conv.conv`` (an ``nn.Conv2d``); they run as a (1, 3, 3) 3D
+    convolution over the camera-major volume viewed as ``(B·K, C, N, H, W)`` (no copy), so output
+    pixel j is centred on sweep pixel 2j (SPEC §1). Columns wrap around with ``wrap_x`` (the
+    zero-padded convolution with its seam columns recomputed, no padded copy of the volume).
+
+    The sweep and this convolution are two steps today; :meth:`fastsweep.nn.OmniMVSNet.transfer_sweep`
+    is the one place a fused ``fs.sweep_conv(features, weight, bias, ...)`` replaces them.
+
+    ``forward(S)``: ``(B, K·C, N, H, W)`` (any float dtype, camera-major channels) ->
+    ``(B, K·C, N, ceil(H/2), ceil(W/2))``.
+    """
+
+    def __init__(self, channels: int, wrap_x: bool = True):
+        super().__init__()
+        self.channels = int(channels)
+        self.wrap_x = bool(wrap_x)
+        proto = nn.Conv2d(self.channels, self.channels, 3, stride=2, padding=1, bias=True)  # PyTorch's init
+        self.weight = nn.Parameter(proto.weight.detach().clone())
+        self.bias = nn.Parameter(proto.bias.detach().clone())
+
+    def forward(self, S: Tensor) -> Tensor:
+        C = self.channels
+        if S.ndim != 5 or S.shape[1] % C:
+            raise ValueError(f"S: expected a swept volume (B, K·{C}, N, H, W), got {tuple(S.shape)}")
+        B, KC, N, H, W = S.shape
+        x = S.reshape(B * (KC // C), C, N, H, W)
+        w = self.weight[:, :, None]
+
+        def padded(t):
+            return F.conv3d(t, w, self.bias, (1, 2, 2), (0, 1, 1))
+
+        def unpadded_x(t):
+            return F.conv3d(t, w, self.bias, (1, 2, 2), (0, 1, 0))
+
+        out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
+        return out.reshape(B, KC, *out.shape[2:])
+
+    def extra_repr(self) -> str:
+        return f"channels={self.channels}, wrap_x={self.wrap_x}"
+
+
 class SepConv3d(nn.Module):
-    """A 3D convolution separated into a 3×3×1 spatial kernel (over H, W) and a 1×1×17 kernel
-    along the inverse-depth axis D, then BatchNorm and ELU (the paper's 3D blocks).
+    """The paper's 3D block: a 3D convolution separated, as FoundationStereo's axial-planar
+    convolution, into a 3×3×1 kernel over (H, W) and a 1×1×17 kernel along the hypotheses D, each
+    followed by BatchNorm and ELU (the skip, if any, added after the second BatchNorm, before its
+    ELU). The 17 taps run along D, the sweep's inverse-depth axis: matching evidence for one
+    pixel lies along its hypotheses, so the long kernel aggregates it where it lives, and the
+    spatial context comes from the 3×3 kernel and the hourglass's down-sampling.
 
     Args:
         in_channels, out_channels: channel counts (the intermediate has ``out_channels``).
@@ -130,7 +193,7 @@ class SepConv3d(nn.Module):
         depth_kernel: taps along D (17).
         wrap_x: columns wrap around (360° panorama).
 
-    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D/s, H/s, W/s)``.
+    ``forward(x, residual=None)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D/s, H/s, W/s)``.
     """
 
     def __init__(self, in_channels: int, out_channels: int, stride: int = 1, depth_kernel: int = 17,
@@ -138,45 +201,105 @@ class SepConv3d(nn.Module):
         super().__init__()
         self.spatial = WrapConv3d(in_channels, out_channels, (1, 3, 3), stride=(1, stride, stride),
                                   padding=(0, 1, 1), bias=False, wrap_x=wrap_x)
+        self.bn1 = nn.BatchNorm3d(out_channels)
         self.depth = nn.Conv3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(stride, 1, 1),
                                padding=(depth_kernel // 2, 0, 0), bias=False)
-        self.bn = nn.BatchNorm3d(out_channels)
+        self.bn2 = nn.BatchNorm3d(out_channels)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
         # in-place ELU: its backward needs only its output, so BN's output is not kept twice
-        return F.elu(self.bn(self.depth(self.spatial(x))), inplace=True)
+        x = F.elu(self.bn1(self.spatial(x)), inplace=True)
+        return _bn_skip_act(self.bn2(self.depth(x)), residual, F.elu)
 
 
 class SepConvTranspose3d(nn.Module):
-    """The decoder's up-sampling: transposed 3×3×1 (H, W doubled) and 1×1×17 (D doubled)
-    kernels, BatchNorm, ELU. Input voxel (d, y, x) lands on output (2d, 2y, 2x).
+    """The paper's decoder up-sampling: transposed 3×3×1 (H, W doubled) and 1×1×17 (D doubled)
+    kernels, each followed by BatchNorm and ELU (the skip added after the second BatchNorm, before
+    its ELU). Input voxel (d, y, x) lands on output (2d, 2y, 2x).
 
-    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, 2D, 2H, 2W)``.
+    ``norm_act=False`` makes it the network's last layer: the two kernels compose linearly (a
+    separable 3D kernel), the second with a bias, no BatchNorm, no activation.
+
+    ``forward(x, residual=None)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, 2D, 2H, 2W)``.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, depth_kernel: int = 17, wrap_x: bool = True):
+    def __init__(self, in_channels: int, out_channels: int, depth_kernel: int = 17, wrap_x: bool = True,
+                 norm_act: bool = True):
         super().__init__()
+        self.norm_act = bool(norm_act)
         self.spatial = WrapConvTranspose3d(in_channels, out_channels, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1),
                                            output_padding=(0, 1, 1), bias=False, wrap_x=wrap_x)
+        self.bn1 = nn.BatchNorm3d(out_channels) if self.norm_act else None
         self.depth = nn.ConvTranspose3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(2, 1, 1),
-                                        padding=(depth_kernel // 2, 0, 0), output_padding=(1, 0, 0), bias=False)
+                                        padding=(depth_kernel // 2, 0, 0), output_padding=(1, 0, 0),
+                                        bias=not self.norm_act)
+        self.bn2 = nn.BatchNorm3d(out_channels) if self.norm_act else None
+
+    def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
+        if not self.norm_act:
+            return self.depth(self.spatial(x))
+        x = F.elu(self.bn1(self.spatial(x)), inplace=True)
+        return _bn_skip_act(self.bn2(self.depth(x)), residual, F.elu)
+
+
+class Conv3dBlock(nn.Module):
+    """OmniMVS's 3D block (``module/basic.py`` ``Conv3D``): a 3×3×3 convolution with bias,
+    BatchNorm, the skip (if any), ReLU. Zero padding, or columns wrapping with ``wrap_x``.
+
+    ``forward(x, residual=None)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D/s, H/s, W/s)``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1, wrap_x: bool = False):
+        super().__init__()
+        self.conv = WrapConv3d(in_channels, out_channels, 3, stride=stride, padding=1, bias=True, wrap_x=wrap_x)
         self.bn = nn.BatchNorm3d(out_channels)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return F.elu(self.bn(self.depth(self.spatial(x))), inplace=True)
+    def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
+        return _bn_skip_act(self.bn(self.conv(x)), residual, F.relu)
+
+
+class ConvTranspose3dBlock(nn.Module):
+    """OmniMVS's up-sampling block (``DeConv3D``): a 3×3×3 transposed convolution with bias
+    (stride 2, padding 1, output padding 1: voxel (d, y, x) lands on (2d, 2y, 2x)), BatchNorm,
+    the skip, ReLU; ``norm_act=False`` (the last layer): the convolution alone.
+
+    ``forward(x, residual=None)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, 2D, 2H, 2W)``.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, wrap_x: bool = False, norm_act: bool = True):
+        super().__init__()
+        self.norm_act = bool(norm_act)
+        self.conv = WrapConvTranspose3d(in_channels, out_channels, 3, stride=2, padding=1, output_padding=1,
+                                        bias=True, wrap_x=wrap_x)
+        self.bn = nn.BatchNorm3d(out_channels) if self.norm_act else None
+
+    def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
+        if not self.norm_act:
+            return self.conv(x)
+        return _bn_skip_act(self.bn(self.conv(x)), residual, F.relu)
+
+
+def _bn_skip_act(y: Tensor, residual: Optional[Tensor], act) -> Tensor:
+    # the skip after BatchNorm, before the activation (OmniMVS's order); out of place, so the
+    # sum takes the promoted dtype under autocast (BatchNorm may answer in float32)
+    if residual is not None:
+        y = y + residual
+    return act(y, inplace=True)
 
 
 class ResBlock2d(nn.Module):
-    """Two 3×3 convolutions (dilated by ``dilation``) with BatchNorm, ReLU and an identity skip.
+    """OmniMVS's 2D residual block: two 3×3 convolutions with bias (dilated by ``dilation``),
+    each followed by BatchNorm; ReLU after the first, the identity skip added after the second
+    BatchNorm, then ReLU.
 
     ``forward(x)``: ``(N, C, h, w)`` -> ``(N, C, h, w)``.
     """
 
     def __init__(self, channels: int, dilation: int = 1):
         super().__init__()
-        self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False)
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=True)
         self.bn1 = nn.BatchNorm2d(channels)
-        self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=False)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=dilation, dilation=dilation, bias=True)
         self.bn2 = nn.BatchNorm2d(channels)
 
     def forward(self, x: Tensor) -> Tensor:

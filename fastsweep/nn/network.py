@@ -1,19 +1,28 @@
-"""``OmniMVSNet``: the network the paper trains (SPEC §4), built on the three fastsweep ops.
+"""``OmniMVSNet``: the network the paper trains (SPEC §4), OmniMVS's layout on the three fastsweep ops.
 
 ::
 
-    images (B, K, 3, h, w)
-      -> FeatureExtractor, shared over cameras          (B·K, C, h/2, w/2)        stride 2
-      -> SphericalSweep (fs.sweep), N/2 spheres          (B, K·C, D/2, H/2, W/2)   camera-major
-      -> Hourglass3d: separable 3D convs, ELU            levels (2C, r=2) (4C, r=4) (8C, r=8)
-         + transposed convs back up                      responses V (B, D, H, W)
-      -> SoftArgmaxConfidence (fs.softargmax_confidence) index, expectation, confidence, ...
-      -> [normals] SweptFeatureResampler (fs.resample) of the three encoder levels at the
-         index (B, 14C, H, W) -> NormalHead              normals (B, 3, H, W)
+    images (B, K, 1 or 3, h, w)
+      -> standardize_images: grey, per image over its valid pixels      (B·K, 1, h, w)
+      -> FeatureExtractor, shared over cameras: 5×5/2, 8 residual blocks (B·K, C, h/2, w/2)   stride 2
+      -> SphericalSweep (fs.sweep) at the output's full size, D/2 spheres (B, K·C, D/2, H, W)    camera-major
+      -> TransferConv: 3×3 stride 2, per camera and sphere               (B, K·C, D/2, H/2, W/2)
+      -> Hourglass3d: fusion, five encoder levels, four up-steps        levels 2C/2, 4C/4, 4C/8, 4C/16, 8C/32
+                                                                         responses V (B, D, H, W)
+      -> SoftArgmaxConfidence (fs.softargmax_confidence)                index, expectation, confidence, ...
+      -> [normals] SweptFeatureResampler (fs.resample) of the five levels at the index, one launch
+         (B, 22C, H, W) -> NormalHead                                    normals (B, 3, H, W)
 
-``r`` is the reduction against the output ``(D, H, W)``. The spheres of the sweep are every
-other of the D output hypotheses (``q[::2]``), so half-resolution index i sits on output index
-2i, as columns and voxels do at every level (SPEC §1, "feature maps at stride s").
+``/r`` is the reduction against the output ``(D, H, W)``. The spheres of the sweep are every other
+of the D output hypotheses (``q[::2]``), so half-resolution index i sits on output index 2i, as
+columns and voxels do at every level (SPEC §1, "feature maps at stride s"). ``transfer=False``
+sweeps straight at ``(H/2, W/2)`` instead of the full-resolution sweep + transfer convolution.
+
+Two variants: ``"paper"`` (the default): the 3D blocks are separable (3×3×1 then 1×1×17 along the
+hypotheses, BatchNorm and ELU after each), columns wrap around the seam; ``"omnimvs"``: OmniMVS
+itself (hyu-cvlab/omnimvs-pytorch ``module/network.py``): 3×3×3 convolutions with bias, ReLU,
+zero padding — parameter for parameter, so its released weights load through
+:func:`fastsweep.models.convert_omnimvs`. docs/network.md has the layer table and the deviations.
 """
 
 from __future__ import annotations
@@ -25,22 +34,34 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint as _checkpoint
 
+from fastsweep import checks
 from fastsweep.reference import resample as _ref_resample
 from fastsweep.reference import softargmax_confidence as _ref_softargmax
 from fastsweep.reference import sweep as _ref_sweep
 from fastsweep.cameras import Rig
-from fastsweep.geometry import inverse_depths, sweep_grid
+from fastsweep.geometry import inverse_depths
 
 from .confidence import SoftArgmaxConfidence
 from .heads import NormalHead
-from .layers import ResBlock2d, SepConv3d, SepConvTranspose3d, WrapConvTranspose3d
+from .inputs import standardize_images
+from .layers import (Conv3dBlock, ConvTranspose3dBlock, ResBlock2d, SepConv3d, SepConvTranspose3d,
+                     TransferConv)
 from .resample import SweptFeatureResampler
 from .sweep import SphericalSweep
 
-__all__ = ["OmniMVSNet", "OmniMVSOutput", "FeatureExtractor", "Hourglass3d"]
+__all__ = ["OmniMVSNet", "OmniMVSOutput", "FeatureExtractor", "Hourglass3d", "ARCH_VERSION", "VARIANTS",
+           "REDUCTIONS"]
 
+# The network's layout, saved in net.config["arch"]: 1 = the three-level hourglass with the
+# half-resolution sweep (fastsweep <= 0.1.0), 2 = OmniMVS's layout (issue 18). A checkpoint of
+# another layout cannot load into this one (fastsweep.checkpoint refuses it by name).
+ARCH_VERSION = 2
+VARIANTS = ("paper", "omnimvs")
 _OPS = ("fused", "reference")
-_REDUCTIONS = (2, 4, 8)
+# the encoder levels' reductions against the output (D, H, W), and their channels in units of C
+REDUCTIONS = (2, 4, 8, 16, 32)
+_LEVEL_CHANNELS = (2, 4, 4, 4, 8)
+_DILATIONS = (1, 1, 1, 1, 1, 2, 3, 4)
 
 
 class OmniMVSOutput(NamedTuple):
@@ -61,74 +82,111 @@ class OmniMVSOutput(NamedTuple):
 
 
 class FeatureExtractor(nn.Module):
-    """The 2D residual feature extractor, shared by every camera: a 5×5 stride-2 convolution,
-    residual blocks (dilations 1, 1, 1, 2, 3, 4: the receptive field grows without more
-    down-sampling), a final 3×3 convolution without normalisation or activation.
+    """OmniMVS's 2D feature network, shared by every camera: a 5×5 stride-2 convolution
+    (BatchNorm, ReLU), 8 residual blocks of two 3×3 convolutions (dilations 1, 1, 1, 1, 1, 2, 3,
+    4: the receptive field grows without more down-sampling), a last 3×3 convolution without
+    normalisation or activation. Every convolution has a bias, as OmniMVS's.
 
-    ``forward(x)``: ``(N, 3, h, w)`` -> ``(N, C, ceil(h/2), ceil(w/2))``; feature pixel j is
-    centred on image pixel 2j.
+    ``forward(x)``: ``(N, in_channels, h, w)`` -> ``(N, C, ceil(h/2), ceil(w/2))``; feature pixel
+    j is centred on image pixel 2j.
     """
 
-    def __init__(self, channels: int, in_channels: int = 3, dilations=(1, 1, 1, 2, 3, 4)):
+    def __init__(self, channels: int, in_channels: int = 1, dilations=_DILATIONS):
         super().__init__()
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, channels, 5, stride=2, padding=2, bias=False),
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, channels, 5, stride=2, padding=2, bias=True),
                                   nn.BatchNorm2d(channels), nn.ReLU(inplace=True))
         self.blocks = nn.Sequential(*[ResBlock2d(channels, d) for d in dilations])
-        self.out = nn.Conv2d(channels, channels, 3, padding=1)
+        self.out = nn.Conv2d(channels, channels, 3, padding=1, bias=True)
 
     def forward(self, x: Tensor) -> Tensor:
         return self.out(self.blocks(self.stem(x)))
 
 
-class Hourglass3d(nn.Module):
-    """The 3D encoder–decoder: swept volume -> matching responses and the encoder levels.
+class EncoderStage(nn.Module):
+    """One level of the 3D encoder: ``main`` (a stride-2 block, or the first 2C block of level 1)
+    carries the path on; ``skip`` (two blocks off it) is the level's output: the decoder's skip
+    and what the normal head resamples."""
 
-    Encoder (every block a :class:`~fastsweep.nn.layers.SepConv3d`: 3×3×1 then 1×1×17 kernels,
-    BatchNorm, ELU), reductions against the output:
-    ``r=2``: ``K·C -> 2C``, ``2C -> 2C`` (level 1); ``r=4``: stride 2 ``2C -> 4C``, ``4C -> 4C``
-    (level 2); ``r=8``: stride 2 ``4C -> 8C``, ``8C -> 8C`` (level 3).
-    Decoder: :class:`~fastsweep.nn.layers.SepConvTranspose3d` ``8C -> 4C`` + level 2,
-    ``4C -> 2C`` + level 1, then a 3×3×3 transposed convolution ``2C -> 1`` to ``(D, H, W)``.
+    def __init__(self, block, in_channels: int, out_channels: int, stride: int):
+        super().__init__()
+        self.main = block(in_channels, out_channels, stride)
+        self.skip = nn.ModuleList([block(out_channels, out_channels, 1), block(out_channels, out_channels, 1)])
+
+
+class Hourglass3d(nn.Module):
+    """The 3D encoder–decoder (OmniMVS's ``CostCompute``): swept volume -> matching responses and
+    the five encoder levels.
+
+    Encoder, reductions against the output: ``fusion`` ``K·C -> 2C``; stage 1 (/2): a 2C block,
+    the level ``2C``; stages 2–5: a stride-2 block to ``4C`` (/4), ``4C`` (/8), ``4C`` (/16),
+    ``8C`` (/32), each level two blocks off the main path (:class:`EncoderStage`).
+    Decoder: ``ups`` transposed ``8C -> 4C`` (+ level 4), ``4C -> 4C`` (+ level 3), ``4C -> 4C``
+    (+ level 2), ``4C -> 2C`` (+ level 1), each skip added after BatchNorm, before the
+    activation; ``out``: transposed ``2C -> 1`` (no BatchNorm, no activation) to ``(D, H, W)``.
 
     Args:
         in_channels: K·C of the swept volume.
         channels: C.
+        variant: ``"paper"`` (:class:`~fastsweep.nn.layers.SepConv3d` /
+            :class:`~fastsweep.nn.layers.SepConvTranspose3d`: separable 3×3×1 + 1×1×17, ELU) or
+            ``"omnimvs"`` (:class:`~fastsweep.nn.layers.Conv3dBlock` /
+            :class:`~fastsweep.nn.layers.ConvTranspose3dBlock`: 3×3×3 with bias, ReLU).
         checkpoint: run each block under ``torch.utils.checkpoint`` while gradients are on (the
             block's inner tensors are recomputed in the backward instead of kept; note BatchNorm
             then updates its running statistics in the recomputation too).
+        wrap_x: columns wrap around (360° panorama); False zero-pads them (OmniMVS).
 
-    ``forward(S)``: ``(B, K·C, D/2, H/2, W/2)`` -> ``(V (B, D, H, W), [level1, level2, level3])``,
-    levels ``(B, 2C, D/2, H/2, W/2)``, ``(B, 4C, D/4, H/4, W/4)``, ``(B, 8C, D/8, H/8, W/8)``.
+    ``forward(S)``: ``(B, K·C, D/2, H/2, W/2)`` -> ``(V (B, D, H, W), [level 1, ..., level 5])``,
+    level i ``(B, c_i·C, D/r_i, H/r_i, W/r_i)`` with ``c = (2, 4, 4, 4, 8)``, ``r = (2, 4, 8, 16,
+    32)``; D, H and W multiples of 32.
     """
 
-    def __init__(self, in_channels: int, channels: int, checkpoint: bool = False, wrap_x: bool = True):
+    def __init__(self, in_channels: int, channels: int, checkpoint: bool = False, wrap_x: bool = True,
+                 variant: str = "paper"):
         super().__init__()
-        c1, c2, c3 = 2 * channels, 4 * channels, 8 * channels
+        if variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         self.checkpoint = bool(checkpoint)
-        self.stem = SepConv3d(in_channels, c1, wrap_x=wrap_x)
-        self.enc1 = SepConv3d(c1, c1, wrap_x=wrap_x)
-        self.down2 = SepConv3d(c1, c2, stride=2, wrap_x=wrap_x)
-        self.enc2 = SepConv3d(c2, c2, wrap_x=wrap_x)
-        self.down3 = SepConv3d(c2, c3, stride=2, wrap_x=wrap_x)
-        self.enc3 = SepConv3d(c3, c3, wrap_x=wrap_x)
-        self.up2 = SepConvTranspose3d(c3, c2, wrap_x=wrap_x)
-        self.up1 = SepConvTranspose3d(c2, c1, wrap_x=wrap_x)
-        self.out = WrapConvTranspose3d(c1, 1, 3, stride=2, padding=1, output_padding=1, bias=True, wrap_x=wrap_x)
+        self.variant = variant
+        if variant == "paper":
+            def block(i, o, s):
+                return SepConv3d(i, o, stride=s, wrap_x=wrap_x)
 
-    def _run(self, block: nn.Module, x: Tensor) -> Tensor:
+            def up(i, o, last=False):
+                return SepConvTranspose3d(i, o, wrap_x=wrap_x, norm_act=not last)
+        else:
+            def block(i, o, s):
+                return Conv3dBlock(i, o, stride=s, wrap_x=wrap_x)
+
+            def up(i, o, last=False):
+                return ConvTranspose3dBlock(i, o, wrap_x=wrap_x, norm_act=not last)
+        c = [k * channels for k in _LEVEL_CHANNELS]  # 2C, 4C, 4C, 4C, 8C
+        self.fusion = block(in_channels, c[0], 1)
+        self.stages = nn.ModuleList([EncoderStage(block, c[0], c[0], 1)] +
+                                    [EncoderStage(block, c[i - 1], c[i], 2) for i in range(1, 5)])
+        self.ups = nn.ModuleList([up(c[4], c[3]), up(c[3], c[2]), up(c[2], c[1]), up(c[1], c[0])])
+        self.out = up(c[0], 1, last=True)
+
+    def _run(self, block: nn.Module, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
         if self.checkpoint and torch.is_grad_enabled():
             # no random ops in the blocks: skipping the RNG state save keeps CUDA-graph capture legal
-            return _checkpoint(block, x, use_reentrant=False, preserve_rng_state=False)
-        return block(x)
+            return _checkpoint(block, x, residual, use_reentrant=False, preserve_rng_state=False)
+        return block(x, residual)
 
     def forward(self, S: Tensor):
-        f1 = self._run(self.enc1, self._run(self.stem, S))
-        f2 = self._run(self.enc2, self._run(self.down2, f1))
-        f3 = self._run(self.enc3, self._run(self.down3, f2))
-        u2 = self._run(self.up2, f3) + f2
-        u1 = self._run(self.up1, u2) + f1
-        V = self._run(self.out, u1).squeeze(1)
-        return V, [f1, f2, f3]
+        x = self._run(self.fusion, S)
+        levels = []
+        for stage in self.stages:
+            x = self._run(stage.main, x)
+            skip = x
+            for blk in stage.skip:
+                skip = self._run(blk, skip)
+            levels.append(skip)
+        u = levels[-1]
+        for up, skip in zip(self.ups, reversed(levels[:-1])):
+            u = self._run(up, u, skip)
+        V = self._run(self.out, u).squeeze(1)
+        return V, levels
 
 
 def _scope(name: str):
@@ -137,15 +195,17 @@ def _scope(name: str):
 
 
 class OmniMVSNet(nn.Module):
-    """The paper's network (SPEC §4): OmniMVS with ELU, separable 3D convolutions, the
-    expectation-based confidence and, optionally, the swept-feature-resampling normal head.
+    """The paper's network (SPEC §4): OmniMVS (Won et al., TPAMI 2020) with ELU and separable 3D
+    convolutions in the hourglass, the expectation-based confidence and, optionally, the
+    swept-feature-resampling normal head on all five encoder levels.
 
     Args:
         rig: the K cameras (:class:`fastsweep.Rig`), one image size.
-        base_channels: C (the paper: 16, 8, 4).
-        num_indices: D, output inverse-depth hypotheses (the paper: 96); a multiple of 8.
-        size: ``(H, W)`` of the equirect output (the paper: 160×640); multiples of 8.
-        normals: build the normal head (resampling + :class:`NormalHead`).
+        base_channels: C (the paper: 16, 8, 4; OmniMVS's default: 32).
+        num_indices: D, output inverse-depth hypotheses (the paper: 96); a multiple of 32.
+        size: ``(H, W)`` of the equirect output (the paper: 160×640); multiples of 32.
+        normals: build the normal head (resampling + :class:`NormalHead`). None: True for the
+            paper's variant, False for ``"omnimvs"`` (OmniMVS has no normal head).
         ops: ``"fused"`` — the public ops (``fs.sweep``, ``fs.softargmax_confidence``,
             ``fs.resample``: Triton on CUDA); ``"reference"`` — the same weights through
             ``fastsweep.reference`` (pure PyTorch, plain autograd).
@@ -154,12 +214,26 @@ class OmniMVSNet(nn.Module):
         phi_max_deg: half-height of the equirect output.
         lambda_v: λ_v of ĉ = σ(λ_v·v̂) (the paper: 0.5).
         checkpoint: ``torch.utils.checkpoint`` on the 3D hourglass's blocks (memory for time).
+        variant: ``"paper"`` (separable 3×3×1 + 1×1×17 3D convolutions, ELU) or ``"omnimvs"``
+            (OmniMVS itself: 3×3×3 convolutions, ReLU, parameter for parameter).
+        in_channels: 1 — grey input (OmniMVS's default; colour images are averaged to grey) —
+            or 3 (colour).
+        transfer: True — OmniMVS's sweep at the output's full size ``(H, W)`` on D/2 spheres,
+            then the learned 3×3 stride-2 transfer convolution (:class:`TransferConv`); False —
+            the sweep straight at ``(H/2, W/2)`` (4× fewer samples, no full-resolution volume, no
+            transfer weights; a deviation from the paper).
+        wrap_x: columns wrap around the panorama's seam in every convolution over the equirect
+            grid (transfer, 3D blocks). None: True for the paper's variant, False for
+            ``"omnimvs"`` (OmniMVS zero-pads). The normal head and the resampling always wrap.
+        arch: the layout version (:data:`ARCH_VERSION`); another value is refused.
 
     ``forward(images, masks=None, normals=None)``:
 
-    * images ``(B, K, 3, h, w)`` float in [0, 1], the rig's image size (normalised inside);
+    * images ``(B, K, 1 or 3, h, w)`` float, the rig's image size: standardised inside
+      (:func:`~fastsweep.nn.standardize_images`: grey or colour as ``in_channels`` says, each
+      image by its mean and deviation over its valid pixels, invalid pixels 0);
     * masks ``None``, ``(K, h, w)`` or ``(B, K, h, w)`` bool, True = invalid pixel (OmniMVS
-      invalid masks): images and features are zeroed there;
+      invalid masks, outside the field of view); None: every pixel counts;
     * normals: None runs the head iff it was built and the network is training; True / False
       force it (True needs ``normals=True`` at construction).
 
@@ -169,9 +243,14 @@ class OmniMVSNet(nn.Module):
     """
 
     def __init__(self, rig: Rig, base_channels: int = 16, num_indices: int = 96, size=(160, 640),
-                 normals: bool = True, ops: str = "fused", min_depth: Optional[float] = None,
-                 phi_max_deg: float = 45.0, lambda_v: float = 0.5, checkpoint: bool = False):
+                 normals: Optional[bool] = None, ops: str = "fused", min_depth: Optional[float] = None,
+                 phi_max_deg: float = 45.0, lambda_v: float = 0.5, checkpoint: bool = False,
+                 variant: str = "paper", in_channels: int = 1, transfer: bool = True,
+                 wrap_x: Optional[bool] = None, arch: int = ARCH_VERSION):
         super().__init__()
+        if arch != ARCH_VERSION:
+            raise ValueError(f"arch: this fastsweep builds network layout {ARCH_VERSION} (OmniMVS's), got {arch!r} "
+                             "(a configuration of another version; retrain, or use the fastsweep that wrote it)")
         if not isinstance(rig, Rig):
             raise TypeError(f"rig: expected a fastsweep.Rig, got {type(rig).__name__}")
         sizes = {tuple(int(s) for s in cam.image_size) for cam in rig.cameras}
@@ -179,13 +258,17 @@ class OmniMVSNet(nn.Module):
             raise ValueError(f"rig: expected one image size for all cameras, got {sorted(sizes)}")
         if ops not in _OPS:
             raise ValueError(f"ops: expected one of {_OPS}, got {ops!r}")
+        if variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+        if in_channels not in (1, 3):
+            raise ValueError(f"in_channels: expected 1 (grey) or 3 (colour), got {in_channels!r}")
         H, W = int(size[0]), int(size[1])
         D, C = int(num_indices), int(base_channels)
-        if D < 8 or D % 8:
-            raise ValueError(f"num_indices: expected a positive multiple of 8 (the hourglass halves D three "
-                             f"times), got {num_indices}")
-        if H < 8 or W < 8 or H % 8 or W % 8:
-            raise ValueError(f"size: expected (H, W) multiples of 8 (the hourglass halves them three times), "
+        if D < 32 or D % 32:
+            raise ValueError(f"num_indices: expected a positive multiple of 32 (D/2 spheres, halved four more "
+                             f"times by the hourglass), got {num_indices}")
+        if H < 32 or W < 32 or H % 32 or W % 32:
+            raise ValueError(f"size: expected (H, W) multiples of 32 (the hourglass's deepest level is at 1/32), "
                              f"got {tuple(size)}")
         if C < 1:
             raise ValueError(f"base_channels: expected a positive integer, got {base_channels}")
@@ -193,6 +276,10 @@ class OmniMVSNet(nn.Module):
             min_depth = rig.min_depth
         if min_depth is None:
             raise ValueError("min_depth: the rig has no min_depth; pass min_depth= (metres)")
+        if normals is None:
+            normals = variant == "paper"
+        if wrap_x is None:
+            wrap_x = variant == "paper"
         self.rig = rig
         self.image_size = sizes.pop()
         self.num_cameras = len(rig)
@@ -202,53 +289,43 @@ class OmniMVSNet(nn.Module):
         self.min_depth = float(min_depth)
         self.phi_max_deg = float(phi_max_deg)
         self.lambda_v = float(lambda_v)
-        self.config = {"base_channels": C, "num_indices": D, "size": [H, W], "normals": self.normals, "ops": ops,
-                       "min_depth": self.min_depth, "phi_max_deg": self.phi_max_deg, "lambda_v": self.lambda_v,
-                       "checkpoint": bool(checkpoint)}
+        self.variant, self.in_channels = variant, int(in_channels)
+        self.wrap_x = bool(wrap_x)
+        self.config = {"arch": ARCH_VERSION, "variant": variant, "base_channels": C, "num_indices": D,
+                       "size": [H, W], "in_channels": self.in_channels, "transfer": bool(transfer),
+                       "wrap_x": self.wrap_x, "normals": self.normals, "ops": ops, "min_depth": self.min_depth,
+                       "phi_max_deg": self.phi_max_deg, "lambda_v": self.lambda_v, "checkpoint": bool(checkpoint)}
 
         q = inverse_depths(D, self.min_depth)  # float64
-        sweep_q = q[::2]
-        half = (H // 2, W // 2)
-        self.features = FeatureExtractor(C)
-        self.sweep = SphericalSweep(rig, sweep_q, half, stride=2, phi_max_deg=self.phi_max_deg)
-        self.hourglass = Hourglass3d(self.num_cameras * C, C, checkpoint=checkpoint)
+        sweep_size = (H, W) if transfer else (H // 2, W // 2)
+        self.features = FeatureExtractor(C, self.in_channels)
+        self.sweep = SphericalSweep(rig, q[::2], sweep_size, stride=2, phi_max_deg=self.phi_max_deg)
+        self.transfer = TransferConv(C, wrap_x=self.wrap_x) if transfer else None
+        self.hourglass = Hourglass3d(self.num_cameras * C, C, checkpoint=checkpoint, wrap_x=self.wrap_x,
+                                     variant=variant)
         self.softargmax = SoftArgmaxConfidence(self.lambda_v)
         if self.normals:
-            self.resampler = SweptFeatureResampler(wrap_x=True, reductions=_REDUCTIONS)
-            self.normal_head = NormalHead((2 + 4 + 8) * C, hidden=(4 * C, 2 * C), num_indices=D, size=(H, W),
-                                          phi_max_deg=self.phi_max_deg)
+            self.resampler = SweptFeatureResampler(wrap_x=True, reductions=REDUCTIONS)
+            self.normal_head = NormalHead(sum(_LEVEL_CHANNELS) * C, hidden=(4 * C, 2 * C), num_indices=D,
+                                          size=(H, W), phi_max_deg=self.phi_max_deg)
         else:
             self.resampler = None
             self.normal_head = None
-        if ops == "reference":
-            # the reference sweep needs the sampling grid itself; the fused op may not keep one
-            self.register_buffer("reference_grid", sweep_grid(rig, sweep_q, *half, stride=2,
-                                                              phi_max_deg=self.phi_max_deg), persistent=False)
-        else:
-            self.reference_grid = None
 
     # ---- forward --------------------------------------------------------------------------
     def _check_inputs(self, images: Tensor, masks: Optional[Tensor]):
         K, (h, w) = self.num_cameras, self.image_size
         if not isinstance(images, Tensor) or not images.is_floating_point():
-            raise TypeError(f"images: expected a float tensor of shape (B, {K}, 3, {h}, {w}), got "
+            raise TypeError(f"images: expected a float tensor of shape (B, {K}, 1 or 3, {h}, {w}), got "
                             f"{type(images).__name__ if not isinstance(images, Tensor) else images.dtype}")
-        if images.ndim != 5 or tuple(images.shape[1:]) != (K, 3, h, w):
-            raise ValueError(f"images: expected shape (B, {K}, 3, {h}, {w}) (K cameras of the rig's image size), "
-                             f"got {tuple(images.shape)}")
+        if images.ndim != 5 or images.shape[1] != K or images.shape[2] not in (1, 3) or tuple(images.shape[3:]) != (h, w):
+            raise ValueError(f"images: expected shape (B, {K}, 1 or 3, {h}, {w}) (K cameras of the rig's image "
+                             f"size, grey or colour), got {tuple(images.shape)}")
         B = images.shape[0]
         if masks is None:
             return B, None
-        if not isinstance(masks, Tensor) or masks.dtype != torch.bool:
-            raise TypeError(f"masks: expected a bool tensor of shape ({K}, {h}, {w}) or ({B}, {K}, {h}, {w}) "
-                            f"(True = invalid), got {masks.dtype if isinstance(masks, Tensor) else type(masks).__name__}")
-        if masks.ndim == 3:
-            masks = masks[None]
-        if masks.ndim != 4 or tuple(masks.shape[1:]) != (K, h, w) or masks.shape[0] not in (1, B):
-            raise ValueError(f"masks: expected shape ({K}, {h}, {w}) or ({B}, {K}, {h}, {w}), got {tuple(masks.shape)}")
-        if masks.device != images.device:
-            raise ValueError(f"masks: expected device {images.device} like images, got {masks.device}")
-        return B, masks.expand(B, K, h, w)
+        masks = checks.image_masks(masks, B, K, h, w, images.device)
+        return B, masks
 
     def _want_normals(self, normals: Optional[bool]) -> bool:
         if normals is None:
@@ -257,20 +334,34 @@ class OmniMVSNet(nn.Module):
             raise ValueError("normals: True needs a network built with normals=True (it has no normal head)")
         return bool(normals)
 
+    def transfer_sweep(self, features: Tensor) -> Tensor:
+        """The swept volume the hourglass reads: features ``(B, K, C, h/2, w/2)`` ->
+        ``(B, K·C, D/2, H/2, W/2)``.
+
+        ``transfer=True``: the sweep at ``(H, W)`` then :class:`TransferConv`. This is the one
+        place the fused ``fs.sweep_conv`` replaces the two steps (``ops="fused"``)::
+
+            fs.sweep_conv(features, self.transfer.weight, self.transfer.bias, rig=self.rig,
+                          inverse_depths=self.sweep.inverse_depths, size=self.size, stride=2,
+                          wrap_x=self.wrap_x)
+        """
+        with _scope("fastsweep.sweep"):
+            if self.ops == "fused":
+                S = self.sweep(features)
+            else:
+                S = _ref_sweep(features, self.sweep.grid())
+        if self.transfer is None:
+            return S
+        with _scope("fastsweep.transfer_conv"):
+            return self.transfer(S)
+
     def forward(self, images: Tensor, masks: Optional[Tensor] = None, normals: Optional[bool] = None) -> OmniMVSOutput:
         B, masks = self._check_inputs(images, masks)
         want_normals = self._want_normals(normals)
         K, (h, w), C = self.num_cameras, self.image_size, self.base_channels
-        x = (images.reshape(B * K, 3, h, w).to(self.features.out.weight.dtype) - 0.5) / 0.25
-        if masks is not None:
-            x = x.masked_fill(masks.reshape(B * K, 1, h, w), 0.0)
-        f = self.features(x)
-        if masks is not None:
-            f = f.masked_fill(masks.reshape(B * K, 1, h, w)[..., ::2, ::2], 0.0)
-        f = f.reshape(B, K, C, *f.shape[-2:])
-
-        with _scope("fastsweep.sweep"):
-            S = self.sweep(f) if self.ops == "fused" else _ref_sweep(f, self.reference_grid)
+        x = standardize_images(images, masks, self.in_channels)
+        f = self.features(x.reshape(B * K, self.in_channels, h, w).to(self.features.out.weight.dtype))
+        S = self.transfer_sweep(f.reshape(B, K, C, *f.shape[-2:]))
         V, levels = self.hourglass(S)
         with _scope("fastsweep.softargmax_confidence"):
             sc = self.softargmax(V) if self.ops == "fused" else _ref_softargmax(V, self.lambda_v)
@@ -281,10 +372,12 @@ class OmniMVSNet(nn.Module):
                 if self.ops == "fused":
                     R = self.resampler(levels, sc.index)
                 else:
-                    R = _ref_resample(levels, sc.index, wrap_x=True, reductions=list(_REDUCTIONS))
+                    R = _ref_resample(levels, sc.index, wrap_x=True, reductions=list(REDUCTIONS))
             n = self.normal_head(R, sc.index)
         return OmniMVSOutput(sc.index, sc.expectation, sc.confidence, sc.entropy, sc.prob_at_index, n)
 
     def extra_repr(self) -> str:
-        return (f"cameras={self.num_cameras}, image_size={self.image_size}, base_channels={self.base_channels}, "
-                f"num_indices={self.num_indices}, size={self.size}, normals={self.normals}, ops={self.ops!r}")
+        return (f"variant={self.variant!r}, cameras={self.num_cameras}, image_size={self.image_size}, "
+                f"base_channels={self.base_channels}, num_indices={self.num_indices}, size={self.size}, "
+                f"in_channels={self.in_channels}, transfer={self.transfer is not None}, wrap_x={self.wrap_x}, "
+                f"normals={self.normals}, ops={self.ops!r}")

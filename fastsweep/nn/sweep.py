@@ -29,8 +29,8 @@ class SphericalSweep(nn.Module):
 
     ``forward(features)``: ``(B, K, C, h, w)`` (or a list of K ``(B, C, h, w)``) ->
     ``(B, K·C, N, H, W)``. On CUDA the cameras are projected inside the kernel (mode (b): no grid
-    exists); on the CPU the reference samples a float32 grid it builds once per device and
-    keeps (not a buffer).
+    exists); on the CPU the reference samples the float32 :meth:`grid` it builds once per device
+    and keeps (not a buffer).
 
     Buffers, all float64 (``.half()`` / ``.to(dtype)`` move them but never cast them: the
     projection needs float64): ``cameras`` ``(K, P)`` (the packed rig,
@@ -62,17 +62,34 @@ class SphericalSweep(nn.Module):
             self._buffers[n] = t.to(moved.device) if moved.dtype != torch.float64 else moved
         return self
 
-    def _reference_grid(self) -> Tensor:
-        key = (self.cameras.device, *((id(t), t._version) for t in (self.cameras, self.inverse_depths, self.rays)))
+    def grid(self) -> Tensor:
+        """The sampling grid of the buffers: ``(K, N, H, W, 2)`` float32 feature pixels, NaN
+        outside the field of view (:func:`fastsweep.reference.sweep.grid_from_packed`), on the
+        buffers' device. What the CPU path samples, and what ``fastsweep.reference.sweep``
+        needs to run this sweep; kept between calls while the buffers are unchanged.
+
+        Always an ordinary tensor, also when built under ``torch.inference_mode()`` (a cached
+        inference tensor could not be used by autograd afterwards). Buffers that are inference
+        tensors themselves (a module built or moved under ``inference_mode``) carry no version
+        counter to validate a cache with: the grid is then rebuilt at every call.
+        """
+        geometry = (self.cameras, self.inverse_depths, self.rays)
+        if torch.compiler.is_compiling():
+            return grid_from_packed(*geometry)
+        if any(t.is_inference() for t in geometry):
+            with torch.inference_mode(False):
+                return grid_from_packed(*geometry)
+        key = (self.cameras.device, *((id(t), t._version) for t in geometry))
         if self._grid is None or self._grid[0] != key:
-            self._grid = (key, grid_from_packed(self.cameras, self.inverse_depths, self.rays))
+            with torch.inference_mode(False):
+                self._grid = (key, grid_from_packed(*geometry))
         return self._grid[1]
 
     def forward(self, features) -> Tensor:
         F = checks.sweep_features(features)
         if backend.use_triton(F) or torch.compiler.is_compiling():
             return sweep_packed(F, self.cameras, self.inverse_depths, self.rays, self.out_dtype)
-        return _sweep(F, self._reference_grid(), out_dtype=self.out_dtype)
+        return _sweep(F, self.grid(), out_dtype=self.out_dtype)
 
     def extra_repr(self) -> str:
         return (f"cameras={len(self.rig)}, num_spheres={self.inverse_depths.numel()}, size={self.size}, "
