@@ -24,7 +24,7 @@ import torch
 
 from .cameras import Rig
 
-__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "unwrap", "plain"]
+__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "check_architecture", "unwrap", "plain"]
 
 FORMAT = "fastsweep-checkpoint/1"
 
@@ -120,7 +120,24 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     for key in ("model", "rig", "state_dict", "step"):
         if key not in ckpt:
             raise ValueError(f"{path}: checkpoint has no {key!r} entry")
+    check_architecture(ckpt, path)
     return ckpt
+
+
+def check_architecture(ckpt: dict, path="checkpoint") -> None:
+    """``ValueError`` (one line, naming ``path``) unless ``ckpt["model"]["arch"]`` is the network
+    layout this fastsweep builds (:data:`fastsweep.nn.ARCH_VERSION`); checkpoints written before
+    the layout had a version (fastsweep <= 0.1.0, the three-level hourglass) have none."""
+    from .nn.network import ARCH_VERSION
+
+    model = ckpt.get("model") if isinstance(ckpt, dict) else None
+    arch = model.get("arch", 1) if isinstance(model, dict) else None
+    if arch != ARCH_VERSION:
+        wrote = (ckpt.get("versions") or {}).get("fastsweep", "an older fastsweep") if isinstance(ckpt, dict) else "?"
+        raise ValueError(f"{path}: a checkpoint of network layout {arch} (written by fastsweep {wrote}); this fastsweep "
+                         f"builds layout {ARCH_VERSION} (OmniMVS's five-level hourglass with the transfer convolution), "
+                         "so its weights cannot load: retrain it with `fastsweep train`, or load it with the "
+                         "fastsweep that wrote it")
 
 
 def load_model(path, map_location="cpu", ops: str | None = None):

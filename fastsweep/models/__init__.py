@@ -19,6 +19,10 @@ Use::
 and on the command line ``fastsweep predict omnimvs_c4_synthetic --data DIR`` (a shipped name
 works wherever a checkpoint path does). ``python -m fastsweep.models package CKPT --name N
 --command "..." --eval eval.json`` installs a trained checkpoint here with its metadata.
+
+OmniMVS's own released weights (hyu-cvlab/omnimvs-pytorch) run through fastsweep's ops as the
+``variant="omnimvs"`` network: :func:`convert_omnimvs` renames their tensors, :func:`omnimvs_config`
+reads C and the input channels from them.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ import os
 from dataclasses import dataclass, field
 
 __all__ = ["DEFAULT", "ModelInfo", "list_models", "model_info", "weights_path", "load_pretrained",
-           "resolve_checkpoint", "package", "main"]
+           "resolve_checkpoint", "package", "main", "convert_omnimvs", "omnimvs_config"]
 
 DEFAULT = "omnimvs_c4_synthetic"
 FOLDER = os.path.dirname(os.path.abspath(__file__))
@@ -174,6 +178,114 @@ def package(checkpoint: str, name: str, *, description: str, command: str, eval_
     with open(os.path.join(folder, f"{name}.json"), "w") as fh:
         json.dump(meta, fh, indent=1)
     return model_info(name, folder)
+
+
+# ---- OmniMVS's released weights ---------------------------------------------------------------
+#
+# The official network (module/network.py, "architecture submitted to PAMI") names its tensors
+#   feature_layers.layers.{0..17}.{conv,bn}.*        0: 5x5/2; 2j+1, 2j+2: residual block j; 17: last conv
+#   spherical_sweep.transfer_conv.conv.{weight,bias} the 3x3/2 transfer convolution
+#   cost_computes.fusion.{conv,bn}.*
+#   cost_computes.convs.{0..14}.{conv,bn}.*          3k: level k+1's main block; 3k+1, 3k+2: its skip
+#   cost_computes.deconv{1..5}.{conv,bn}.*           deconv5 without bn
+# (a "module." prefix when it was saved from nn.DataParallel). fastsweep's omnimvs variant holds
+# the same tensors, in the same shapes, under the names below.
+
+_BN = ("weight", "bias", "running_mean", "running_var", "num_batches_tracked")
+
+
+def _omnimvs_names(C: int, in_channels: int, K: int) -> dict:
+    """{official name: (fastsweep name, shape)} of OmniMVS's state dict at C channels."""
+    names = {}
+
+    def block(src, dst, shape, bn_dst=None, bn=True):
+        # src: official module prefix (its .conv / .bn); dst: fastsweep's conv, bn_dst its BatchNorm
+        co = shape[1] if src.startswith("cost_computes.deconv") else shape[0]
+        names[f"{src}.conv.weight"] = (f"{dst}.weight", shape)
+        names[f"{src}.conv.bias"] = (f"{dst}.bias", (co,))
+        if bn:
+            for t in _BN:
+                names[f"{src}.bn.{t}"] = (f"{bn_dst}.{t}", () if t == "num_batches_tracked" else (co,))
+
+    block("feature_layers.layers.0", "features.stem.0", (C, in_channels, 5, 5), "features.stem.1")
+    for i in range(1, 17):
+        j, n = (i - 1) // 2, 1 if i % 2 else 2
+        block(f"feature_layers.layers.{i}", f"features.blocks.{j}.conv{n}", (C, C, 3, 3), f"features.blocks.{j}.bn{n}")
+    block("feature_layers.layers.17", "features.out", (C, C, 3, 3), bn=False)
+    block("spherical_sweep.transfer_conv", "transfer", (C, C, 3, 3), bn=False)
+    c = [2 * C, 4 * C, 4 * C, 4 * C, 8 * C]
+    block("cost_computes.fusion", "hourglass.fusion.conv", (c[0], K * C, 3, 3, 3), "hourglass.fusion.bn")
+    for k in range(5):
+        cin = c[max(k - 1, 0)]
+        for m, (dst, ci) in enumerate(((f"stages.{k}.main", cin), (f"stages.{k}.skip.0", c[k]),
+                                       (f"stages.{k}.skip.1", c[k]))):
+            block(f"cost_computes.convs.{3 * k + m}", f"hourglass.{dst}.conv", (c[k], ci, 3, 3, 3),
+                  f"hourglass.{dst}.bn")
+    for i, (ci, co) in enumerate(((c[4], c[3]), (c[3], c[2]), (c[2], c[1]), (c[1], c[0])), 1):
+        # transposed convolutions keep (in, out, k, k, k)
+        block(f"cost_computes.deconv{i}", f"hourglass.ups.{i - 1}.conv", (ci, co, 3, 3, 3), f"hourglass.ups.{i - 1}.bn")
+    block("cost_computes.deconv5", "hourglass.out.conv", (c[0], 1, 3, 3, 3), bn=False)
+    return names
+
+
+def _omnimvs_state(state_dict) -> dict:
+    if not isinstance(state_dict, dict):
+        raise TypeError(f"state_dict: expected OmniMVS's state dict (or its snapshot with 'net_state_dict'), "
+                        f"got {type(state_dict).__name__}")
+    if "net_state_dict" in state_dict:  # run_test_omnimvs.py's snapshot: {"CH", "net_state_dict", ...}
+        state_dict = state_dict["net_state_dict"]
+    return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
+
+
+def omnimvs_config(state_dict) -> dict:
+    """The :class:`~fastsweep.nn.OmniMVSNet` keyword arguments that OmniMVS's weights fix:
+    ``{"variant": "omnimvs", "base_channels": C, "in_channels": 1 or 3}``; ``num_indices`` (the
+    official default is 192), ``size`` and the rig are the user's."""
+    sd = _omnimvs_state(state_dict)
+    key = "feature_layers.layers.0.conv.weight"
+    if key not in sd or getattr(sd[key], "ndim", 0) != 4:
+        raise ValueError(f"state_dict: no {key} (C, 1 or 3, 5, 5): not OmniMVS's network")
+    C, cin = int(sd[key].shape[0]), int(sd[key].shape[1])
+    return {"variant": "omnimvs", "base_channels": C, "in_channels": cin}
+
+
+def convert_omnimvs(state_dict) -> dict:
+    """OmniMVS's weights (hyu-cvlab/omnimvs-pytorch ``OmniMVSNet.state_dict()``, its snapshot
+    ``{"CH", "net_state_dict"}`` or a ``nn.DataParallel`` one) as fastsweep's
+    ``variant="omnimvs"`` state dict: every official tensor, renamed, same shape and values.
+
+    Raises ``ValueError`` naming the first tensor that is missing, unknown or of another shape.
+
+    The result holds every parameter and BatchNorm buffer of the network; the sweep's geometry
+    buffers come from the rig, so load it with ``strict=False`` and expect those alone missing::
+
+        sd = torch.load("omnimvs_plus_ft.pt", map_location="cpu")
+        net = OmniMVSNet(rig, num_indices=192, **omnimvs_config(sd))   # 4 cameras, as OmniMVS
+        missing, unexpected = net.load_state_dict(convert_omnimvs(sd), strict=False)
+        # missing == ["sweep.cameras", "sweep.inverse_depths"], unexpected == []
+
+    fastsweep samples at feature pixel u/2 for image pixel u (SPEC §1), OmniMVS's grids land up
+    to half a feature pixel off at the far edge: outputs agree closely, not bitwise.
+    """
+    sd = _omnimvs_state(state_dict)
+    cfg = omnimvs_config(sd)
+    C, cin = cfg["base_channels"], cfg["in_channels"]
+    fusion = sd.get("cost_computes.fusion.conv.weight")
+    if fusion is None or fusion.ndim != 5 or fusion.shape[1] % C:
+        raise ValueError(f"state_dict: cost_computes.fusion.conv.weight: expected (2C, K·C, 3, 3, 3) with C={C}, got "
+                         f"{None if fusion is None else tuple(fusion.shape)}")
+    names = _omnimvs_names(C, cin, fusion.shape[1] // C)
+    for k in sd:
+        if k not in names:
+            raise ValueError(f"state_dict: {k}: not a tensor of OmniMVS's network (C={C})")
+    out = {}
+    for k, (dst, shape) in names.items():
+        if k not in sd:
+            raise ValueError(f"state_dict: {k} is missing (OmniMVS's network at C={C} has {len(names)} tensors)")
+        if tuple(sd[k].shape) != tuple(shape):
+            raise ValueError(f"state_dict: {k}: expected shape {tuple(shape)} at C={C}, got {tuple(sd[k].shape)}")
+        out[dst] = sd[k]
+    return out
 
 
 def main(argv=None) -> int:
