@@ -32,8 +32,11 @@ def _axis_taps(coord: torch.Tensor, n: int, wrap: bool):
     return i0, i1, t, inside
 
 
-def _level_taps(shape, index: torch.Tensor, r: int, wrap_x: bool):
-    """Taps of one level: eight (flat_index (B, H·W), weight, d weight/d index) triples."""
+def level_taps(shape, index: torch.Tensor, r: int, wrap_x: bool):
+    """Taps of one level of ``shape (B, C, D_i, H_i, W_i)`` at reduction ``r`` for index
+    ``(B, H, W)``: eight (flat voxel index ``(B, H·W)`` long, weight, d weight / d index) triples
+    (weights in the accumulation dtype). The benchmark counts the voxels a forward must read
+    from them."""
     _, _, Di, Hi, Wi = shape
     B, H, W = index.shape
     acc = checks.acc_dtype(index)
@@ -68,7 +71,7 @@ def resample_forward(volumes: list[torch.Tensor], index: torch.Tensor, reduction
         acc = checks.acc_dtype(vol)
         flat = vol.reshape(B, C, _voxels(vol)).to(acc)  # explicit sizes: B = 0 or C = 0 is an empty result
         out = flat.new_zeros((B, C, H * W))
-        for idx, wgt, _ in _level_taps(vol.shape, index, r, wrap_x):
+        for idx, wgt, _ in level_taps(vol.shape, index, r, wrap_x):
             out += flat.gather(2, idx[:, None].expand(B, C, -1)) * wgt[:, None].to(acc)
         outs.append(out.reshape(B, C, H, W).to(vol.dtype))
     return torch.cat(outs, 1)
@@ -89,7 +92,7 @@ def resample_backward(grad: torch.Tensor, volumes: list[torch.Tensor], index: to
         c0 += C
         flat = vol.reshape(B, C, _voxels(vol)).to(acc)
         gv = torch.zeros_like(flat)
-        for idx, wgt, dwgt in _level_taps(vol.shape, index, r, wrap_x):
+        for idx, wgt, dwgt in level_taps(vol.shape, index, r, wrap_x):
             e = idx[:, None].expand(B, C, -1)
             gv.scatter_add_(2, e, g * wgt[:, None].to(acc))
             g_index += (g * flat.gather(2, e)).sum(1) * dwgt.to(acc)
