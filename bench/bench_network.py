@@ -1,19 +1,28 @@
 """Benchmark of :class:`fastsweep.nn.OmniMVSNet` on CUDA: what the fused ops buy in a training
 step, and the deployment latency (bench/gpu_check.py section ``network``).
 
+The network is OmniMVS's layout (issue 18): the sweep at the output's full 640×160 on D/2 = 48
+spheres, then the 3×3 stride-2 transfer convolution (``transfer=True``, the default; its
+full-resolution volume is B·K·C·48·160·640 = 1.26 G elements at B = 4, C = 16: 5 GB in float32,
+kept for the backward), a five-level hourglass, the normal head on all five levels (one resample
+launch). ``transfer=False`` rows sweep straight at 320×80 (a quarter of the samples, no
+full-resolution volume): what the transfer costs, and what a fused ``sweep_conv`` could save.
+
 1. Correctness: a small network (C = 4, D = 32, 64×256 output) with the fused ops (Triton) against
    the same weights through ``fastsweep.reference``, float32 and bfloat16 autocast, against the
    float64 reference network: every output and the parameter gradients.
 2. One training step at the paper's recipe — forward, ``L_conf + λ_n·L_normal``, backward, SGD
    (lr 0.003) — at C = 16, batch 4, 640×160, D = 96 on the default rig (4 × 768×800 fisheyes;
    random images and targets, it is a timing): ``ops="fused"`` vs ``ops="reference"``, float32
-   and bfloat16 autocast, eager and ``torch.compile`` (and ``checkpoint=True`` once). GPU time
-   (the whole step, SGD update included, replayed from a CUDA graph), wall time (back-to-back
-   steps), peak memory, and a profile of one step split by kernel into the three ops, the
-   convolutions, BatchNorm + activations, the optimiser and the rest.
-3. Deployment latency: batch 1, ``normals=False``, ``eval()``, C = 4/8/16; eager, CUDA graph,
-   ``torch.compile``, compile + CUDA graph; float32 and bfloat16 autocast; ms per frame (each
-   call synchronised: what one frame waits) and frames per second.
+   and bfloat16 autocast, eager and ``torch.compile`` (and ``checkpoint=True`` once), the fused
+   bfloat16 step also with ``transfer=False``. GPU time (the whole step, SGD update included,
+   replayed from a CUDA graph), wall time (back-to-back steps), peak memory, and a profile of one
+   step split by kernel into the three ops, the transfer convolution, the other convolutions,
+   BatchNorm + activations, the optimiser and the rest.
+3. Deployment latency: batch 1, ``normals=False``, ``eval()``, C = 4/8/16 (and C = 16 with
+   ``transfer=False``); eager, CUDA graph, ``torch.compile``, compile + CUDA graph; float32 and
+   bfloat16 autocast; ms per frame (each call synchronised: what one frame waits) and frames per
+   second.
 
 Every configuration runs in its own ``try`` (an OOM or a compile failure is a row, not the end),
 rows print as they land, and the optional ones (most ``torch.compile`` runs) are skipped once the
@@ -49,6 +58,7 @@ LAMBDA_N = 1.0
 DEPLOY_CHANNELS = (16, 4, 8)
 DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 OPS_CATEGORIES = ("sweep", "softargmax_confidence", "resample")
+SCOPE_CATEGORIES = OPS_CATEGORIES + ("transfer_conv",)  # OmniMVSNet's record_function scopes
 CHECK = {"base_channels": 4, "num_indices": 32, "size": (64, 256)}  # the correctness network
 CHECK_RIG_SCALE = 0.25
 RIG_SCALE = 1.0  # the default rig: 4 × 768×800
@@ -138,7 +148,7 @@ def _graph_replay(fn, n: int = 3):
 
 # ---- where a step's time goes ---------------------------------------------------------------
 
-_SCOPES = {f"fastsweep.{name}": name for name in OPS_CATEGORIES}  # record_function labels in OmniMVSNet
+_SCOPES = {f"fastsweep.{name}": name for name in SCOPE_CATEGORIES}  # record_function labels in OmniMVSNet
 _OP_PREFIXES = {f"fastsweep::{name}": name for name in OPS_CATEGORIES}  # the registered ops (+ _backward)
 
 
@@ -158,8 +168,9 @@ def _ancestors(ev):
 
 
 def breakdown(events, time_of=None) -> dict:
-    """Split a profile's device time into the three ops, convolutions, optimizer, BatchNorm and
-    activations (ELU/ReLU, forward and backward), and the rest.
+    """Split a profile's device time into the three ops, the transfer convolution, the other
+    convolutions, optimizer, BatchNorm and activations (ELU/ReLU, forward and backward), and the
+    rest.
 
     A kernel belongs to an op when it was launched inside the op's ``record_function`` scope
     (OmniMVSNet names its three calls) or a registered ``fastsweep::`` op (compiled graphs, the
@@ -314,9 +325,10 @@ def check_correctness(seed=None) -> list[dict]:
 
 
 class _TrainCase:
-    def __init__(self, rig, ops, dtype_name, mode, data):
+    def __init__(self, rig, ops, dtype_name, mode, data, transfer=True):
         self.ops, self.dtype_name, self.mode = ops, dtype_name, mode
-        self.net = OmniMVSNet(rig, ops=ops, checkpoint=mode.endswith("checkpoint"), **TRAIN).to(DEVICE).train()
+        self.net = OmniMVSNet(rig, ops=ops, checkpoint=mode.endswith("checkpoint"), transfer=transfer,
+                              **TRAIN).to(DEVICE).train()
         self.fwd = torch.compile(self.net) if mode.startswith("compile") else self.net
         self.opt = torch.optim.SGD(self.net.parameters(), lr=LR)
         self.images, self.targets = data
@@ -330,12 +342,12 @@ class _TrainCase:
         self.opt.step()
 
 
-def train_row(rig, ops, dtype_name, mode, data, out_dir) -> dict:
-    row = {"ops": ops, "dtype": dtype_name, "mode": mode}
+def train_row(rig, ops, dtype_name, mode, data, out_dir, transfer=True) -> dict:
+    row = {"ops": ops, "dtype": dtype_name, "mode": mode, "transfer": transfer}
     case = None
     try:
         t = time.perf_counter()
-        case = _TrainCase(rig, ops, dtype_name, mode, data)
+        case = _TrainCase(rig, ops, dtype_name, mode, data, transfer)
         case.step()  # compile, autotune, first allocation
         torch.cuda.synchronize()
         row["first_step_s"] = time.perf_counter() - t
@@ -352,7 +364,7 @@ def train_row(rig, ops, dtype_name, mode, data, out_dir) -> dict:
         if err:
             row["graph_error"] = err
         row["gpu_ms"] = row["graph_ms"] if row["graph_ms"] is not None else row["event_ms"]
-        name = f"profile_network_train_{ops}_{dtype_name}_{mode}.txt"
+        name = f"profile_network_train_{ops}_{dtype_name}_{mode}{'' if transfer else '_direct'}.txt"
         row["profile_ms"] = profile_step(case.step, os.path.join(out_dir, name))
     except Exception as e:  # noqa: BLE001 - OOM / compile failure: a row, not the end
         row["error"] = _error(e)
@@ -377,20 +389,21 @@ def train_data(rig, seed: int = 0):
 # ---- 3. deployment latency ---------------------------------------------------------------------
 
 
-def deploy_rows(rig, C, dtype_name, modes, images, ops="fused") -> list[dict]:
+def deploy_rows(rig, C, dtype_name, modes, images, ops="fused", transfer=True) -> list[dict]:
     """Batch-1 inference without the normal head: each mode's latency per frame."""
     rows = []
     net = None
     try:
         net = OmniMVSNet(rig, base_channels=C, num_indices=TRAIN["num_indices"], size=TRAIN["size"],
-                         normals=False, ops=ops).to(DEVICE).eval()
+                         normals=False, ops=ops, transfer=transfer).to(DEVICE).eval()
     except Exception as e:  # noqa: BLE001
-        rows.append({"C": C, "ops": ops, "dtype": dtype_name, "mode": "build", "error": _error(e)})
+        rows.append({"C": C, "ops": ops, "transfer": transfer, "dtype": dtype_name, "mode": "build",
+                     "error": _error(e)})
         print("deploy", rows[-1], flush=True)
         return rows
     compiled = None
     for mode in modes:
-        row = {"C": C, "ops": ops, "dtype": dtype_name, "mode": mode}
+        row = {"C": C, "ops": ops, "transfer": transfer, "dtype": dtype_name, "mode": mode}
         try:
             if mode.startswith("compile") and compiled is None:
                 compiled = torch.compile(net)
@@ -445,11 +458,7 @@ def gpu_section(ctx) -> dict:
     result = {"budget_s": budget, "cudnn_benchmark": True, "cudnn_allow_tf32": torch.backends.cudnn.allow_tf32,
               "train_shape": {"batch": BATCH, **TRAIN, "images": [len(rig), *rig.cameras[0].image_size]},
               "skipped": []}
-    result["parameters"] = {}
-    for C in (4, 8, 16):
-        net = OmniMVSNet(rig, base_channels=C, num_indices=TRAIN["num_indices"], size=TRAIN["size"])
-        n_head = sum(p.numel() for p in net.normal_head.parameters())
-        result["parameters"][C] = {"total": sum(p.numel() for p in net.parameters()), "normal_head": n_head}
+    result["parameters"] = parameter_counts(rig)
     print("parameters", result["parameters"], flush=True)
     try:
         try:
@@ -466,6 +475,9 @@ def gpu_section(ctx) -> dict:
                 train.append(train_row(rig, ops, dtype_name, "eager", data, ctx.out_dir))
         # torch.utils.checkpoint on the hourglass's blocks: the memory it saves, the time it costs
         train.append(train_row(rig, "fused", "bfloat16", "eager+checkpoint", data, ctx.out_dir))
+        # the direct half-resolution sweep: what the full-resolution sweep + transfer conv cost
+        train.append(train_row(rig, "fused", "bfloat16", "eager", data, ctx.out_dir, transfer=False))
+        train.append(train_row(rig, "fused", "float32", "eager", data, ctx.out_dir, transfer=False))
 
         h, w = rig.cameras[0].image_size
         img1 = torch.rand(1, len(rig), 3, h, w, device=DEVICE, generator=torch.Generator(device=DEVICE).manual_seed(1))
@@ -475,6 +487,8 @@ def gpu_section(ctx) -> dict:
                 deploy += deploy_rows(rig, C, dtype_name, ("eager", "eager+graph"), img1)
         for dtype_name in DTYPES:  # what the fused sweep and soft-argmax buy at batch 1
             deploy += deploy_rows(rig, DEPLOY_CHANNELS[0], dtype_name, ("eager", "eager+graph"), img1, ops="reference")
+        for dtype_name in DTYPES:  # what the full-resolution sweep + transfer conv cost at batch 1
+            deploy += deploy_rows(rig, DEPLOY_CHANNELS[0], dtype_name, ("eager", "eager+graph"), img1, transfer=False)
 
         # torch.compile: first the runs that must be there, then the others while the budget lasts
         first, *others = DEPLOY_CHANNELS
@@ -502,15 +516,30 @@ def gpu_section(ctx) -> dict:
     return result
 
 
+def parameter_counts(rig) -> dict:
+    """Parameters per C: the paper's network (total, its normal head, its transfer conv), and
+    OmniMVS's (``variant="omnimvs"``: 3×3×3 blocks, no head)."""
+    out = {}
+    for C in (4, 8, 16):
+        net = OmniMVSNet(rig, base_channels=C, num_indices=TRAIN["num_indices"], size=TRAIN["size"])
+        omni = OmniMVSNet(rig, base_channels=C, num_indices=TRAIN["num_indices"], size=TRAIN["size"],
+                          variant="omnimvs")
+        out[C] = {"total": sum(p.numel() for p in net.parameters()),
+                  "normal_head": sum(p.numel() for p in net.normal_head.parameters()),
+                  "transfer": sum(p.numel() for p in net.transfer.parameters()),
+                  "omnimvs": sum(p.numel() for p in omni.parameters())}
+    return out
+
+
 def speedups(train_rows) -> list[dict]:
-    """Reference over fused, per precision and mode: GPU time, wall time, peak memory."""
-    by = {(r["ops"], r["dtype"], r["mode"]): r for r in train_rows if "error" not in r}
+    """Reference over fused, per precision, mode and transfer: GPU time, wall time, peak memory."""
+    by = {(r["ops"], r["dtype"], r["mode"], r.get("transfer", True)): r for r in train_rows if "error" not in r}
     out = []
-    for (ops, dt, mode), f in by.items():
-        r = by.get(("reference", dt, mode))
+    for (ops, dt, mode, transfer), f in by.items():
+        r = by.get(("reference", dt, mode, transfer))
         if ops != "fused" or r is None:
             continue
-        row = {"dtype": dt, "mode": mode}
+        row = {"dtype": dt, "mode": mode, "transfer": transfer}
         for key in ("gpu_ms", "wall_ms", "peak_GB"):
             if f.get(key) and r.get(key):
                 row[f"reference/fused {key}"] = r[key] / f[key]
@@ -522,11 +551,11 @@ def speedups(train_rows) -> list[dict]:
     return out
 
 
-TRAIN_COLUMNS = ["ops", "dtype", "mode", "gpu_ms", "graph_ms", "event_ms", "wall_ms", "peak_GB", "peak_extra_GB",
+TRAIN_COLUMNS = ["ops", "transfer", "dtype", "mode", "gpu_ms", "graph_ms", "event_ms", "wall_ms", "peak_GB", "peak_extra_GB",
                  "first_step_s", "error"]
-PROFILE_COLUMNS = ["ops", "dtype", "mode", "total", "sweep", "softargmax_confidence", "resample", "convolutions",
-                   "optimizer", "rest"]
-DEPLOY_COLUMNS = ["C", "ops", "dtype", "mode", "latency_ms", "fps", "gpu_ms", "event_ms", "peak_extra_MB", "first_call_s",
+PROFILE_COLUMNS = ["ops", "transfer", "dtype", "mode", "total", "sweep", "transfer_conv", "softargmax_confidence",
+                   "resample", "convolutions", "optimizer", "rest"]
+DEPLOY_COLUMNS = ["C", "ops", "transfer", "dtype", "mode", "latency_ms", "fps", "gpu_ms", "event_ms", "peak_extra_MB", "first_call_s",
                   "error"]
 
 
@@ -545,13 +574,14 @@ def summary(result: dict) -> str:
                  f"D={TRAIN['num_indices']}, default rig; gpu_ms = CUDA-graph replay of the whole step (event_ms "
                  "where capture failed), wall_ms = back-to-back steps")
     lines.append(harness.table(result.get("train", []), TRAIN_COLUMNS))
-    prof_rows = [{"ops": r["ops"], "dtype": r["dtype"], "mode": r["mode"], **r["profile_ms"]}
+    prof_rows = [{"ops": r["ops"], "transfer": r.get("transfer", True), "dtype": r["dtype"], "mode": r["mode"],
+                  **r["profile_ms"]}
                  for r in result.get("train", []) if "profile_ms" in r]
     lines.append("profile of one step, device ms by category (compiled reference ops fuse into inductor kernels: 'rest')")
     lines.append(harness.table(prof_rows, PROFILE_COLUMNS))
     if result.get("speedups"):
         lines.append("reference / fused")
-        cols = sorted({k for r in result["speedups"] for k in r}, key=lambda k: (k not in ("dtype", "mode"), k))
+        cols = sorted({k for r in result["speedups"] for k in r}, key=lambda k: (k not in ("dtype", "mode", "transfer"), k))
         lines.append(harness.table(result["speedups"], cols))
     lines.append("deployment: batch 1, normals=False, eval; latency_ms = one synchronised frame (graph: replay)")
     lines.append(harness.table(result.get("deploy", []), DEPLOY_COLUMNS))
@@ -565,7 +595,7 @@ import torch, fastsweep as fs
 from fastsweep.nn import OmniMVSNet
 from fastsweep.synthetic import default_rig
 rig = default_rig(scale=1 / 8)
-net = OmniMVSNet(rig, base_channels=2, num_indices=16, size=(32, 64)).cuda()
+net = OmniMVSNet(rig, base_channels=2, num_indices=32, size=(32, 64)).cuda()
 x = torch.rand(2, 4, 3, *rig.cameras[0].image_size, device="cuda")
 for enabled in (False, True):
     with torch.autocast("cuda", dtype=torch.bfloat16, enabled=enabled):
@@ -619,7 +649,7 @@ def _cpu_smoke(budget_s: float = 30.0) -> dict:
     c.memory_allocated = c.max_memory_allocated = lambda *a: 0
     torch.compile = functools.partial(compile_, backend="aot_eager")
     DEVICE, BATCH, DEPLOY_CHANNELS, CHECK_RIG_SCALE, RIG_SCALE = "cpu", 2, (2, 3), 1 / 16, 1 / 16
-    TRAIN = CHECK = {"base_channels": 2, "num_indices": 16, "size": (32, 64)}
+    TRAIN = CHECK = {"base_channels": 2, "num_indices": 32, "size": (32, 64)}
     try:
         res = gpu_section(SimpleNamespace(copy_gbs=None, out_dir=tempfile.mkdtemp(), quick=False,
                                           network_budget_s=budget_s))

@@ -1,8 +1,9 @@
 """Benchmark of ``fastsweep.resample`` (SPEC §2.3) on CUDA.
 
-Problem (issue 9): B = 4 and B = 1, three encoder levels (32 ch, r = 2), (64 ch, r = 4),
-(128 ch, r = 8) of a D = 96 sweep at 160×640 (depths 48, 24, 12), float32, a smooth index map
-(low-frequency noise over [0, 95], as a network predicts; random indices defeat the caches).
+Problem: B = 4 and B = 1, the network's five encoder levels at C = 16 (issue 18: 2C, 4C, 4C, 4C,
+8C at r = 2, 4, 8, 16, 32: 32, 64, 64, 64, 128 channels) of a D = 96 sweep at 160×640 (depths 48,
+24, 12, 6, 3), float32, one launch per kernel, a smooth index map (low-frequency noise over
+[0, 95], as a network predicts; random indices defeat the caches).
 
 Contenders, each timed from CUDA-graph replays (GPU time) and by do_bench (wall, eager launches):
 
@@ -40,7 +41,7 @@ from fastsweep import checks
 from fastsweep.testing import tolerance_check
 
 H, W, D = 160, 640, 96
-LEVELS = ((32, 2), (64, 4), (128, 8))  # (channels, reduction)
+LEVELS = ((32, 2), (64, 4), (64, 8), (64, 16), (128, 32))  # (channels, reduction): OmniMVSNet's levels at C = 16
 BATCHES = (4, 1)
 DEVICE = "cuda"  # a dry run of this module's logic sets "cpu" (the kernels then run interpreted)
 
@@ -94,19 +95,20 @@ def band_stats(index: torch.Tensor, r: int, Di: int) -> dict:
         return F.max_pool2d(t, (k, k), stride=r)[:, 0] * sign
 
     band = pool(z1, 1.0) - pool(z0, -1.0) + 1
-    return {"mean": float(band.mean()), "p95": float(band.flatten().kthvalue(int(0.95 * band.numel())).values),
+    p95 = band.flatten().kthvalue(max(1, math.ceil(0.95 * band.numel()))).values  # (a 1/32 level may be one column)
+    return {"mean": float(band.mean()), "p95": float(p95),
             "max": float(band.max()), "le4": float((band <= 4).float().mean())}
 
 
 def touched_voxels(shape, index: torch.Tensor, r: int, wrap_x: bool = True) -> int:
     """Distinct voxels (per channel) that some output pixel reads with a nonzero weight."""
-    from fastsweep.reference.resample import _level_taps
+    from fastsweep.reference.resample import level_taps
 
     B = index.shape[0]
     _, _, Di, Hi, Wi = shape
     hit = torch.zeros(B, Di * Hi * Wi, dtype=torch.bool, device=index.device)
     rows = torch.arange(B, device=index.device)[:, None]
-    for flat, wgt, _ in _level_taps(shape, index, r, wrap_x):
+    for flat, wgt, _ in level_taps(shape, index, r, wrap_x):
         m = wgt != 0
         hit[rows.expand_as(flat)[m], flat[m]] = True
     return int(hit.sum())
@@ -202,7 +204,7 @@ def _compare(name, vols, idx, g, result, row):
     row[f"{name}g_index"] = tolerance_check("g_index", grads[-1], ri, di)
 
 
-def check_correctness(seed=None, h=64, w=256, d=96, levels=((8, 2), (16, 4), (24, 8))) -> list[dict]:
+def check_correctness(seed=None, h=64, w=256, d=96, levels=((8, 2), (16, 4), (16, 8), (16, 16), (24, 32))) -> list[dict]:
     """Kernels vs reference on fresh random data: every dtype, contiguous and channels-last
     volumes, a smooth index with depth edges, exact 0 / D − 1 and indices past both ends; both
     index-gradient paths; the deterministic mode twice (bitwise)."""
@@ -452,8 +454,9 @@ GRAPH_COLUMNS = ["B", "fwd_bytes", "fb_bytes", "copy_out_size_GBs", "triton_fwd_
                  "triton_fb_graph_ms", "triton_fused_fb_graph_ms", "triton_det_fb_graph_ms", "baseline_fb_graph_ms",
                  "compile_fb_graph_ms", "triton_fb_graph_pct_copy", "fb_graph_x_baseline", "fb_graph_x_compile",
                  "triton_det_fb_graph_vs_triton"]
-BAND_COLUMNS = ["B", "voxel_bytes", "out_bytes", "baseline_max_err", "band_r2_mean", "band_r2_le4", "band_r4_mean",
-                "band_r4_le4", "band_r8_mean", "band_r8_le4"]
+def band_columns():
+    return ["B", "voxel_bytes", "out_bytes", "baseline_max_err"] + [f"band_r{r}_{k}" for _, r in LEVELS
+                                                                    for k in ("mean", "le4")]
 
 
 def summary(result: dict) -> str:
@@ -464,13 +467,14 @@ def summary(result: dict) -> str:
              f"default index-gradient path: {result.get('default_index_grad')}"]
     for name, cfgs in result.get("chosen_tiles", {}).items():
         lines += [f"  {name} {k}: {v}" for k, v in cfgs.items()]
-    lines.append("resample, 3 levels (32/64/128 ch at r = 2/4/8, D = 96), 160×640, float32, smooth index; "
+    lines.append(f"resample, {len(LEVELS)} levels ({'/'.join(str(c) for c, _ in LEVELS)} ch at r = "
+                 f"{'/'.join(str(r) for _, r in LEVELS)}, D = {D}), {H}×{W}, float32, smooth index; "
                  "ms are do_bench medians (eager launches); x = speed-up")
     lines.append(harness.table(result["rows"], COLUMNS))
     lines.append("the same from CUDA graphs (GPU time); floors in MB; % of copy bandwidth on the floor")
     lines.append(harness.table(result["rows"], GRAPH_COLUMNS))
     lines.append("floor parts (MB) and the depth band per voxel column (mean depths; share <= 4 = one chunk)")
-    lines.append(harness.table(result["rows"], BAND_COLUMNS))
+    lines.append(harness.table(result["rows"], band_columns()))
     if result.get("tile_table"):
         lines.append("every candidate tile alone, batch 4, GPU time")
         keys = ["kernel", "BLOCK_P", "BLOCK_PIX", "BLOCK_C", "BLOCK_D", "BLOCK_Z", "num_warps", "ms", "pct_copy",
@@ -479,9 +483,59 @@ def summary(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _cpu_dry_run() -> dict:
+    """Every code path of :func:`gpu_section` on the CPU, the kernels under the Triton
+    interpreter, at a tiny size that keeps five levels to r = 32 (32×32, D = 32), with stand-ins
+    for the CUDA timings (one host-timed call), ``aot_eager`` for torch.compile and the first
+    candidate tile of each kernel only (tests/test_resample.py runs every tile): catches a broken
+    section before it costs GPU time. The numbers mean nothing. Run with ``TRITON_INTERPRET=1``
+    (about ten minutes on one core)."""
+    import functools
+    import time
+
+    from fastsweep.kernels import resample as K
+    from fastsweep.kernels.tuning import INTERPRET
+
+    if not INTERPRET:
+        raise SystemExit("the dry run needs TRITON_INTERPRET=1 (set before triton is imported)")
+    global DEVICE, H, W, D, LEVELS, BATCHES
+
+    def once(fn, *a, **k):
+        t = time.perf_counter()
+        fn()
+        return (time.perf_counter() - t) * 1e3
+
+    saved = (DEVICE, H, W, D, LEVELS, BATCHES, harness.bench, harness.graph_ms, harness.peak_extra_bytes,
+             torch.compile, torch.cuda.empty_cache, K._FWD_TILES, K._BWD_TILES, K._IG_TILES)
+    K._FWD_TILES, K._BWD_TILES, K._IG_TILES = K._FWD_TILES[:1], K._BWD_TILES[:1], K._IG_TILES[:1]
+    DEVICE, H, W, D, BATCHES = "cpu", 32, 32, 32, (1,)
+    LEVELS = ((2, 2), (3, 4), (2, 8), (3, 16), (4, 32))
+    harness.bench = harness.graph_ms = once
+    harness.peak_extra_bytes = lambda fn: (fn(), 0)[1]
+    torch.compile = functools.partial(torch.compile, backend="aot_eager")
+    torch.cuda.empty_cache = lambda: None
+    try:
+        res = {"correctness": check_correctness(seed=0, h=32, w=32, d=32, levels=LEVELS),
+               "tiles_correct": check_every_tile(seed=0), "rows": run(100.0, batches=BATCHES, n_sets=1),
+               "tile_table": tile_table(1, 100.0)}
+        print(summary(res))
+        return res
+    finally:
+        (DEVICE, H, W, D, LEVELS, BATCHES, harness.bench, harness.graph_ms, harness.peak_extra_bytes,
+         torch.compile, torch.cuda.empty_cache, K._FWD_TILES, K._BWD_TILES, K._IG_TILES) = saved
+
+
 if __name__ == "__main__":
+    import argparse
+    import sys
     from types import SimpleNamespace
 
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cpu-dry-run", action="store_true", help="every code path on the CPU (TRITON_INTERPRET=1)")
+    args = ap.parse_args()
+    if args.cpu_dry_run:
+        res = _cpu_dry_run()
+        sys.exit(0 if all(r["ok"] for r in res["correctness"] + res["tiles_correct"]) else 1)
     bw = harness.copy_bandwidth()
     print(f"copy bandwidth {bw:.0f} GB/s")
     res = gpu_section(SimpleNamespace(copy_gbs=bw, out_dir="out", quick=False))

@@ -53,7 +53,6 @@ def standardize_images(images: Tensor, masks: Optional[Tensor] = None, channels:
         x = x.expand(-1, -1, 3, -1, -1)
     B, K, _, h, w = x.shape
     if masks is None:
-        valid = None
         n = torch.full((), h * w, dtype=x.dtype, device=x.device)
         mean = x.mean((-2, -1), keepdim=True)
         dev = x - mean
