@@ -17,8 +17,9 @@ from fastsweep.checkpoint import load_model, save_checkpoint
 from fastsweep.cli import main
 from fastsweep.nn import OmniMVSNet
 
-# a network of a few thousand random weights on 38x40 images, 8 hypotheses, a 32x8 panorama
-TINY = dict(base_channels=2, num_indices=8, size=(8, 32))
+# a network of a few thousand random weights on 38x40 images, 32 hypotheses, a 64x32 panorama (the
+# smallest the five-level hourglass takes: D, H, W multiples of 32)
+TINY = dict(base_channels=2, num_indices=32, size=(32, 64))
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +146,7 @@ def test_eval_cli_on_synthetic_frames(checkpoints, tmp_path, capsys):
         assert words in text, words
     report = json.loads(out.read_text())  # strict JSON: NaN would not parse with parse_constant below
     json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
-    assert report["step"] == 7 and report["num_indices"] == 8 and report["size"] == [8, 32]
+    assert report["step"] == 7 and report["num_indices"] == 32 and report["size"] == [32, 64]
     net_name = [k for k in report["results"] if k != "classical sweep"]
     assert len(net_name) == 1 and "classical sweep" in report["results"]
     _check_result(report["results"][net_name[0]], head=True)
@@ -161,7 +162,7 @@ def test_eval_cli_on_an_omnimvs_fixture(checkpoints, tmp_path, capsys):
     # its cameras and its images resized to the checkpoint's height
     rig = synthetic.default_rig(0.1, min_depth=1.0)
     root = tmp_path / "set"
-    write_omnimvs_folder(root, rig, seeds=[21, 22, 23], gt_size=(8, 32), num_indices=8,
+    write_omnimvs_folder(root, rig, seeds=[21, 22, 23], gt_size=(32, 64), num_indices=32,
                          split_lists={"test": [2, 3]})
     out = tmp_path / "e.json"
     assert main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--out", str(out),
@@ -180,7 +181,7 @@ def test_eval_cli_on_an_omnimvs_fixture(checkpoints, tmp_path, capsys):
     assert [f["name"] for f in report["results"]["network C=2"]["frames"]] == ["set/00001", "set/00002"]
     capsys.readouterr()
     # no ground truth: a clear one-line error naming the file, exit status 2, no traceback
-    (root / "omnidepth_gt_32" / "00002.tiff").rename(root / "moved.tiff")
+    (root / "omnidepth_gt_64" / "00002.tiff").rename(root / "moved.tiff")
     assert main(["eval", checkpoints[False], "--data", str(root), "--device", "cpu", "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "00002.tiff" in err[0] and "ground truth" in err[0], err
@@ -450,11 +451,11 @@ def paper_sets(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("paper")
     rig = synthetic.default_rig(0.1, min_depth=1.0)
-    write_omnimvs_folder(folder / "sunny", rig, seeds=[21, 22, 23], gt_size=(8, 32), num_indices=8)
-    write_omnimvs_folder(folder / "omnihouse", rig, seeds=[24, 25, 26], gt_size=(16, 32), num_indices=8,
+    write_omnimvs_folder(folder / "sunny", rig, seeds=[21, 22, 23], gt_size=(32, 64), num_indices=32)
+    write_omnimvs_folder(folder / "omnihouse", rig, seeds=[24, 25, 26], gt_size=(64, 64), num_indices=32,
                          gt_phi_deg=90.0, gt_frames=[1, 2])
     torch.manual_seed(1)
-    net = OmniMVSNet(synthetic.default_rig(0.05), base_channels=4, normals=False, num_indices=8, size=(8, 32))
+    net = OmniMVSNet(synthetic.default_rig(0.05), base_channels=4, normals=False, num_indices=32, size=(32, 64))
     ckpt = str(save_checkpoint(folder / "c4.pt", net, step=5, extra={"train_config": {"loss": "conf"}}))
     return folder, ckpt
 
@@ -492,12 +493,12 @@ def test_eval_cli_several_datasets_paper_frames_and_compare(paper_sets, tmp_path
     assert o["measures"]["rms"] == pytest.approx(math.sqrt((per["sunny"]["mse"] + per["omnihouse"]["mse"]) / 2))
     assert report["paper"]["config"] == {"C": 4, "loss": "conf", "fine_tuned": False}
     assert report["paper"]["table_ii"]["row"] == "C4 L_conf"
-    # omnihouse's ±90° GT (16 rows) is centre-cropped to the output's 8 rows (4..11): the
+    # omnihouse's ±90° GT (64 rows) is centre-cropped to the output's 32 rows (16..47): the
     # command counts the pixels the protocol counts on that crop
     from fastsweep.data import read_inverse_depth
 
-    inv = read_inverse_depth(str(folder / "omnihouse" / "omnidepth_gt_32" / "00001.tiff"))
-    _, valid = ev.PROTOCOLS["omnimvs"].ground_truth(inv[4:12], (8, 32), 8, 1.0)
+    inv = read_inverse_depth(str(folder / "omnihouse" / "omnidepth_gt_64" / "00001.tiff"))
+    _, valid = ev.PROTOCOLS["omnimvs"].ground_truth(inv[16:48], (32, 64), 32, 1.0)
     assert report["datasets"]["omnihouse"]["results"]["network C=4"]["frames"][0]["valid_pixels"] == int(valid.sum())
 
 
@@ -518,7 +519,7 @@ def test_eval_cli_selection_errors_are_one_line(paper_sets, checkpoints, tmp_pat
     fails(ckpt, "--data", str(folder / "sunny"), "--paper-frames", words=("paper's frames 1-300", "cam1/0004.png"))
     # a frame of the selection without ground truth
     fails(ckpt, "--data", str(folder / "omnihouse"), "--paper-frames", "--frames", "3",
-          words=("omnidepth_gt_32/00003.tiff", "ground truth", "paper's frames"))
+          words=("omnidepth_gt_64/00003.tiff", "ground truth", "paper's frames"))
     fails(ckpt, "--data", str(folder / "sunny"), "--paper-frames", "--split", "test", words=("--paper-frames",))
     fails(ckpt, "--synthetic", "1", "--compare", "paper", words=("--compare paper", "--data"))
     fails(ckpt, "--paper-frames", words=("--paper-frames", "--data"))

@@ -20,7 +20,7 @@ from fastsweep.commands.predict import parse_frames
 from fastsweep.export import write_ply
 from fastsweep.inference import bind_network, resize_frame
 
-TINY = dict(base_channels=2, num_indices=8, size=(8, 32))
+TINY = dict(base_channels=2, num_indices=32, size=(32, 64))
 PLY_BINARY = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
 
 

@@ -21,7 +21,7 @@ from fastsweep.commands.train import main
 from fastsweep.train import Dist, SyntheticSource, TrainConfig, build_network, compute_loss, train
 
 # a network of a few thousand weights on 38×40 images: a step takes ~0.05 s on one core
-TINY = dict(base_channels=2, num_indices=8, size=(8, 32), image_scale=0.05, progress=False)
+TINY = dict(base_channels=2, num_indices=32, size=(32, 64), image_scale=0.05, progress=False)
 
 
 def losses_of(result):
@@ -30,7 +30,9 @@ def losses_of(result):
 
 def test_loss_falls_on_a_repeated_scene(tmp_path):
     # one scene repeated (scene_pool=1): the network must fit it; the paper's SGD recipe
-    r = train(TrainConfig(out=str(tmp_path), steps=15, batch_size=1, lr=0.01, loss="conf+normal", scene_pool=1,
+    # (lr 0.1: the five-level network fits one scene slowly at the recipe's 0.003, and 0.01 is not
+    # enough in 15 steps: 11.4 -> 10.3)
+    r = train(TrainConfig(out=str(tmp_path), steps=15, batch_size=1, lr=0.1, loss="conf+normal", scene_pool=1,
                           val_scenes=0, ckpt_every=0, log_every=1, **TINY))
     ls = [v for _, v in losses_of(r)]
     assert len(ls) == 15 and all(map(torch.isfinite, torch.tensor(ls)))
@@ -91,7 +93,7 @@ def test_checkpoint_rebuilds_the_network(tmp_path):
     # the rebuilt network reproduces the run's final validation exactly
     from fastsweep.train import validate
 
-    batch = fsdata.synthetic_batch(net.rig, fsdata.validation_seeds(2), (8, 32), 8)
+    batch = fsdata.synthetic_batch(net.rig, fsdata.validation_seeds(2), (32, 64), 32)
     again = validate(net, [batch])
     assert again == r["last_val"] and set(again) >= {"mae", "rms", "over1", "over3", "over5", "auc_conf", "normal_deg"}
     with pytest.raises(FileNotFoundError, match="nothing.pt"):
@@ -103,11 +105,11 @@ def test_cli_trains_on_an_omnimvs_dataset(tmp_path, capsys):
 
     rig = synthetic.default_rig(0.05, min_depth=1.0)
     root = tmp_path / "set"
-    write_omnimvs_folder(root, rig, seeds=[1, 2, 3], gt_size=(8, 32), num_indices=8,
+    write_omnimvs_folder(root, rig, seeds=[1, 2, 3], gt_size=(32, 64), num_indices=32,
                          split_lists={"train": [1, 2], "test": [3]})
     out = tmp_path / "run"
     rc = main(["--data", str(root), "--out", str(out), "--steps", "2", "--batch-size", "2", "--loss", "ent",
-               "--base-channels", "2", "--num-indices", "8", "--size", "32x8", "--val-every", "1",
+               "--base-channels", "2", "--num-indices", "32", "--size", "64x32", "--val-every", "1",
                "--log-every", "1", "--no-progress"])
     assert rc == 0
     rows = [json.loads(x) for x in open(out / "metrics.jsonl")]
