@@ -83,7 +83,7 @@ def write_frame(folder: str, pred: dict, panorama: torch.Tensor, *, q_max: float
     inv = pred["inverse_depth"].cpu().numpy()
     conf = pred["confidence"].cpu().numpy()
     normals = pred["normals"].permute(1, 2, 0).cpu().numpy()
-    for name, img in frame_panels(pred, panorama, q_max).items():
+    for name, img in frame_panels(pred, panorama, q_max, phi_max_deg=phi_max_deg).items():
         path = os.path.join(folder, name)
         if not cv2.imwrite(path, img):
             raise OSError(f"{path}: could not write the PNG")

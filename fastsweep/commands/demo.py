@@ -129,7 +129,7 @@ def _classical(args) -> int:
         progress.step("rendered the synthetic scene")
         source = f"synthetic scene seed {args.seed} ({len(rig)} x {images.shape[1]}x{images.shape[2]} fisheye)"
     res = classical_sweep(rig, images, masks, H, W, D, device=args.device, progress=progress.step)
-    files = write_pictures(args.out, images, res, D, gt)
+    files = write_pictures(args.out, images, res, D, gt, q_max=1 / rig.min_depth, rig=rig)
     print(f"{PROG}: {source}; output {W}x{H}, D={D}, stride {res['stride']}, device {args.device}, "
           f"{time.time() - t0:.1f}s")
     _print_measures(res, gt, D)
@@ -178,7 +178,8 @@ def _network(args) -> int:
     out = SimpleNamespace(**{k: pred[k][None] for k in ("index", "confidence", "entropy", "prob_at_index")})
     res = {"out": out, "panorama": pano, "normals": pred["normals"],
            "normals_source": "normal head" if pred["normals_source"] == "head" else "11x11 plane fit"}
-    files = write_pictures(args.out, images, res, D, gt)
+    files = write_pictures(args.out, images, res, D, gt, q_max=1 / net.min_depth, phi_max_deg=net.phi_max_deg,
+                           rig=rig)
     print(f"{PROG}: network {path} (C={net.base_channels}) on {source}; output {W}x{H}, D={D}, "
           f"device {dev}, {time.time() - t0:.1f}s")
     _print_measures(res, gt, D)
