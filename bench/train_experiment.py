@@ -4,6 +4,9 @@ three and the classical sweep on the same held-out scenes.
 
     python bench/train_experiment.py                 # on the GPU machine, ~8 minutes
     python bench/train_experiment.py --smoke         # a CPU dry run of the whole script (~2 min)
+    python bench/train_experiment.py --steps 3000    # longer than one call: run it again with
+        --resume-from DIR (a folder holding the previous call's <name>.ckpt.pt files, carried to the
+        GPU machine) until every run has its steps; each call continues where the last was cut off
 
 Budget: the L_conf + L_normal run (the slowest per step: it also runs the normal head) trains
 for ``--budget`` seconds; the other two then train for the same number of steps (so the same
@@ -11,16 +14,22 @@ scenes, in the same order: seeds depend only on the step), each capped so that t
 ends inside ``--deadline`` seconds. A warm-up before the timed runs compiles the Triton kernels
 and lets the tile tuner choose, so no run pays for them.
 
-Scale (default): C = 8, D = 48, output 320×80 (±45°), the default rig at image scale 0.5
-(four 220° cameras of 384×400), batch 4, SGD lr 0.003 momentum 0.9, λ_v = 0.5, λ_c = 1,
-λ_n = 1, λ_h = 1, k = 10 — the paper's recipe at a quarter of its output pixels and half its
-hypotheses.
+With ``--steps N`` every run trains for N steps instead, each cut off by the deadline if need be:
+the trainer writes checkpoint.pt every ``--ckpt-every-s`` seconds (``TrainConfig.ckpt_every_s``)
+and this script copies it to ``$OUT/<name>.ckpt.pt`` at once, so a call that ends (or is killed)
+mid-run loses at most that much training; ``--resume-from`` continues each run exactly
+(``TrainConfig.resume``: same weights, optimiser, RNG and scenes as an uninterrupted run). The
+evaluation runs once every run has its N steps.
 
-Writes under $OUT (7 files, well inside 8 files / 16 MB each): ``train_experiment.json`` (the
-configs, steps, throughput in scenes/s, peak GPU memory, the training and validation curves,
-every measure of the four methods), ``table.txt`` (the measures as text), ``loss.png`` and
-``val_mae.png`` (the three runs' curves), ``model_conf_normal.pt`` (the model to ship),
-``model_conf.pt`` and ``model_ent.pt`` (no optimiser state: about 1.4 MB each at C = 8).
+Scale (default): the paper's — C = 8, D = 96, output 640×160 (±45°), the default rig at image
+scale 0.5 (four 220° cameras of 384×400), batch 4, SGD lr 0.003 momentum 0.9, λ_v = 0.5, λ_c = 1,
+λ_n = 1, λ_h = 1, k = 10; the network is the paper's (OmniMVS's layout, the transfer path).
+
+Writes under $OUT (at most 8 files): ``train_experiment.json`` (the configs, steps, throughput in
+scenes/s, peak GPU memory, the training and validation curves, every measure of the four
+methods), ``table.txt`` (the measures as text), ``loss.png`` and ``val_mae.png`` (the three runs'
+curves), ``conf_normal.ckpt.pt``, ``conf.ckpt.pt``, ``ent.ckpt.pt`` (each run's last checkpoint:
+what ``--resume-from`` continues, and what eval, predict and ``fastsweep.models package`` take).
 """
 
 from __future__ import annotations
@@ -96,10 +105,16 @@ def evaluate_all(nets: dict, batches: list, rig, size, D: int, device) -> tuple:
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget", type=float, default=125.0, help="seconds of training of the conf+normal run")
-    ap.add_argument("--deadline", type=float, default=510.0, help="the whole script ends within this (seconds)")
+    ap.add_argument("--deadline", type=float, default=None,
+                    help="the whole script ends within this (seconds; default 510, 150 with --smoke)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="train every run for this many steps (cut off by the deadline; --resume-from continues)")
+    ap.add_argument("--resume-from", default=None, metavar="DIR",
+                    help="a folder with the <name>.ckpt.pt files of an earlier call: continue those runs")
+    ap.add_argument("--ckpt-every-s", type=float, default=60.0, help="seconds between checkpoints copied to $OUT")
     ap.add_argument("--base-channels", type=int, default=8)
-    ap.add_argument("--num-indices", type=int, default=48)
-    ap.add_argument("--size", default="320x80", help="WxH of the output")
+    ap.add_argument("--num-indices", type=int, default=96)
+    ap.add_argument("--size", default="640x160", help="WxH of the output (multiples of 32)")
     ap.add_argument("--image-scale", type=float, default=0.5)
     ap.add_argument("--eval-scenes", type=int, default=32)
     ap.add_argument("--smoke", action="store_true", help="tiny sizes on the CPU, to check the script itself")
@@ -112,11 +127,11 @@ def main():
     common = dict(base_channels=args.base_channels, num_indices=args.num_indices, size=(H, W),
                   image_scale=args.image_scale, batch_size=4, lr=0.003, momentum=0.9, seed=0, val_scenes=8,
                   val_every=200, ckpt_every=0, log_every=25, progress=False, device=str(device))
-    budget, deadline = args.budget, args.deadline
+    budget, deadline = args.budget, 510.0 if args.deadline is None else args.deadline
     if args.smoke:
-        common.update(base_channels=2, num_indices=8, size=(8, 32), image_scale=0.05, batch_size=2, val_scenes=2,
+        common.update(base_channels=2, num_indices=32, size=(32, 64), image_scale=0.05, batch_size=2, val_scenes=2,
                       val_every=5, log_every=2)
-        budget, deadline, args.eval_scenes = 8.0, 150.0, 4
+        budget, deadline, args.eval_scenes = 8.0, 150.0 if args.deadline is None else args.deadline, 4
     H, W = common["size"]
     D = common["num_indices"]
     results = {"env": environment(device), "common": {k: (list(v) if isinstance(v, tuple) else v)
@@ -153,25 +168,41 @@ def main():
     log(f"rendered {len(seeds)} held-out scenes: {results['render_scenes_per_s']:.1f} scenes/s (data alone)")
 
     order = [("conf_normal", "conf+normal"), ("conf", "conf"), ("ent", "ent")]
-    steps = None
+    steps = args.steps
     nets = {}
+    finished = True
     for i, (name, loss) in enumerate(order):
         left = deadline - (time.time() - T0) - 45.0 * (len(order) - i)  # keep time for the evaluation
-        cap = budget if steps is None else min(1.5 * budget, left)
+        cap = budget if steps is None else min(1.5 * budget, left) if args.steps is None else left
         if cap <= 5:
             log(f"{name}: skipped, no time left")
             results["runs"][name] = {"skipped": "no time left"}
+            finished = False
             continue
-        cfg = TrainConfig(out=os.path.join(work, name), loss=loss, steps=steps or 10 ** 9, time_budget_s=cap,
-                          **common)
-        log(f"training {name} (loss {loss}): {'up to %d s' % cap if steps is None else '%d steps, cap %d s' % (steps, cap)}")
+        run_dir = os.path.join(work, name)
+        carried = os.path.join(args.resume_from, f"{name}.ckpt.pt") if args.resume_from else None
+        resume = None
+        if carried and os.path.isfile(carried):
+            os.makedirs(run_dir, exist_ok=True)
+            shutil.copy(carried, os.path.join(run_dir, "checkpoint.pt"))
+            resume = "auto"
+        keep = os.path.join(out_dir, f"{name}.ckpt.pt")
+        cfg = TrainConfig(out=run_dir, loss=loss, steps=steps or 10 ** 9, time_budget_s=cap, resume=resume,
+                          ckpt_every_s=args.ckpt_every_s, **common)
+        log(f"training {name} (loss {loss}): {'up to %d s' % cap if steps is None else '%d steps, cap %d s' % (steps, cap)}"
+            + (f", resumed from {carried}" if resume else ""))
         try:
-            r = train(cfg)
+            r = train(cfg, on_checkpoint=lambda path, step, keep=keep: shutil.copy(path, keep))
         except Exception:  # noqa: BLE001 - one failed run must not lose the others
             results["runs"][name] = {"error": traceback.format_exc()}
             log(f"{name} failed:\n" + results["runs"][name]["error"])
             dump(json_path, results)
+            finished = False
             continue
+        shutil.copy(r["checkpoint"], keep)
+        if args.steps is not None and r["step"] < args.steps:
+            log(f"{name}: cut off at step {r['step']} of {args.steps}; {keep} continues it (--resume-from)")
+            finished = False
         if steps is None:
             steps = r["step"]
         hist = r["history"]
@@ -184,7 +215,6 @@ def main():
             "val_curve": [[h["step"], h.get("mae"), h.get("auc_conf")] for h in hist if h["kind"] == "val"],
             "config": cfg.to_dict(),
         }
-        shutil.copy(r["model"], os.path.join(out_dir, f"model_{name}.pt"))
         net, _ = load_model(r["model"], map_location=device)
         nets[name] = net
         log(f"{name}: {r['step']} steps in {r['train_time_s']:.0f}s, {r.get('scenes_per_s', 0):.1f} scenes/s, "
@@ -201,7 +231,7 @@ def main():
     except Exception:  # noqa: BLE001 - no OpenCV there: the JSON has the curves
         log("plots failed: " + traceback.format_exc().strip().splitlines()[-1])
 
-    if nets:
+    if nets and finished:
         t = time.time()
         measures, table = evaluate_all(nets, eval_batches, rig, (H, W), D, device)
         results["eval"] = {"scenes": len(seeds), "seeds": [seeds[0], seeds[-1]], "results": measures,
@@ -210,6 +240,9 @@ def main():
         with open(os.path.join(out_dir, "table.txt"), "w") as fh:
             fh.write(table + "\n")
         print(table, flush=True)
+    elif not finished:
+        log("not every run has its steps yet: no evaluation in this call (run again with --resume-from)")
+    results["finished"] = finished
     results["total_s"] = round(time.time() - T0, 1)
     dump(json_path, results)
     for name, v in results["runs"].items():

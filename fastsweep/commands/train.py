@@ -55,6 +55,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--val-every", type=nonnegative_int, default=500, help="validate every N steps (0: at the end only)")
     p.add_argument("--ckpt-every", type=nonnegative_int, default=1000,
                    help="write checkpoint.pt every N steps (0: at the end only)")
+    p.add_argument("--ckpt-every-s", type=positive_float, default=None, metavar="SECONDS",
+                   help="also write checkpoint.pt every SECONDS of training (for runs that may be cut off; default: "
+                        "by steps only)")
     p.add_argument("--log-every", type=positive_int, default=10, help="one metrics.jsonl row per N steps")
     p.add_argument("--keep-checkpoints", action="store_true", help="keep checkpoint-<step>.pt files too")
     p.add_argument("--device", type=device, default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
@@ -79,7 +82,8 @@ def config_from_args(args, argv=None):
         image_scale=args.image_scale, rig=args.rig, data=args.data,
         split=None if str(args.split).lower() == "none" else args.split, min_depth=args.min_depth, seed=args.seed,
         scene_pool=args.scene_pool, val_scenes=args.val_scenes, val_every=args.val_every,
-        ckpt_every=args.ckpt_every, log_every=args.log_every, keep_checkpoints=args.keep_checkpoints,
+        ckpt_every=args.ckpt_every, ckpt_every_s=args.ckpt_every_s, log_every=args.log_every,
+        keep_checkpoints=args.keep_checkpoints,
         device=args.device, amp=args.amp, ops=args.ops, activation_checkpoint=args.activation_checkpoint,
         resume=args.resume, progress=not args.no_progress,
         extra={"command": "fastsweep train " + " ".join(argv)} if argv is not None else {})

@@ -53,6 +53,7 @@ class TrainConfig:
     val_scenes: int = 8
     val_every: int = 500
     ckpt_every: int = 1000
+    ckpt_every_s: Optional[float] = None  # also write checkpoint.pt when this much time passed since the last
     log_every: int = 10
     keep_checkpoints: bool = False  # also keep checkpoint-<step>.pt at every checkpoint
     device: str = "auto"
@@ -97,6 +98,8 @@ class TrainConfig:
             raise ValueError(f"phi_max_deg: expected at most 90 degrees, got {self.phi_max_deg!r}")
         if self.min_depth is not None and not (math.isfinite(float(self.min_depth)) and self.min_depth > 0):
             raise ValueError(f"min_depth: expected a positive number of metres, got {self.min_depth!r}")
+        if self.ckpt_every_s is not None and not (float(self.ckpt_every_s) > 0):
+            raise ValueError(f"ckpt_every_s: expected a positive number of seconds, got {self.ckpt_every_s!r}")
         if self.time_budget_s is not None and not (float(self.time_budget_s) > 0):
             raise ValueError(f"time_budget_s: expected a positive number of seconds, got {self.time_budget_s!r}")
         if self.data is not None and self.image_scale != 1.0:

@@ -13,7 +13,7 @@ import json
 import os
 import sys
 import time
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 
@@ -90,8 +90,10 @@ def _restore(net, optimizer, ckpt: dict, device) -> int:
 class Run:
     """One training run's state: device, network, optimiser, data, log."""
 
-    def __init__(self, cfg: TrainConfig, ckpt: Optional[dict], dist: Dist, device: torch.device):
+    def __init__(self, cfg: TrainConfig, ckpt: Optional[dict], dist: Dist, device: torch.device,
+                 on_checkpoint: Optional[Callable[[str, int], None]] = None):
         self.cfg, self.dist, self.device = cfg, dist, device
+        self.on_checkpoint = on_checkpoint
         self.main = dist.rank == 0
         if cfg.batch_size % dist.world:
             raise ValueError(f"batch_size: the global batch {cfg.batch_size} must divide over {dist.world} ranks")
@@ -124,7 +126,7 @@ class Run:
         self.last_val = dict((ckpt.get("extra") or {}).get("last_val") or {}) if ckpt is not None else {}
         self.window = Window((ckpt.get("extra") or {}).get("window") if ckpt is not None else None)
         self.checkpoint_path, self.checkpoint_step = None, None
-        self.t_start = time.time()
+        self.t_start = self.t_checkpoint = time.time()
 
     # -- the loop ------------------------------------------------------------------------------------
     def loop(self) -> None:
@@ -145,7 +147,7 @@ class Run:
                 bar.update(n, {"loss": f"{row['loss']:.4f}", "scenes/s": f"{row['scenes_per_s']:.2f}"})
             if cfg.val_every > 0 and self.step % cfg.val_every == 0:
                 self.validate()
-            if cfg.ckpt_every > 0 and self.step % cfg.ckpt_every == 0:
+            if (cfg.ckpt_every > 0 and self.step % cfg.ckpt_every == 0) or self.checkpoint_due():
                 self.save_checkpoint()
             self.window.t += time.time() - t_side  # throughput counts training steps, not validation
         bar.close()
@@ -157,6 +159,13 @@ class Run:
         if self.dist.active and self.step % self.cfg.log_every:
             return False
         return self.dist.any(time.time() - self.t_start >= self.cfg.time_budget_s, self.device)
+
+    def checkpoint_due(self) -> bool:
+        """A time-based checkpoint (``ckpt_every_s``), decided at log steps so that every rank
+        agrees and the partial window is empty (a resumed log then needs no carried window)."""
+        if self.cfg.ckpt_every_s is None or self.step % self.cfg.log_every:
+            return False
+        return self.dist.any(time.time() - self.t_checkpoint >= self.cfg.ckpt_every_s, self.device)
 
     # -- between steps ----------------------------------------------------------------------------
     def flush(self) -> dict:
@@ -183,11 +192,13 @@ class Run:
         extra = self.extra(window_state)
         path = os.path.join(self.cfg.out, "checkpoint.pt")
         self.checkpoint_path = save_checkpoint(path, self.net, self.optimizer, self.step, extra)
-        self.checkpoint_step = self.step
+        self.checkpoint_step, self.t_checkpoint = self.step, time.time()
         if self.cfg.keep_checkpoints:
             save_checkpoint(os.path.join(self.cfg.out, f"checkpoint-{self.step:07d}.pt"), self.net, self.optimizer,
                             self.step, extra)
         training_plots(self.cfg.out, self.log.rows)
+        if self.on_checkpoint is not None:
+            self.on_checkpoint(self.checkpoint_path, self.step)
 
     def save_model(self) -> str:
         return save_checkpoint(os.path.join(self.cfg.out, "model.pt"), self.net, None, self.step,
@@ -226,13 +237,15 @@ class Run:
         return result
 
 
-def train(config: TrainConfig) -> dict:
+def train(config: TrainConfig, on_checkpoint: Optional[Callable[[str, int], None]] = None) -> dict:
     """Run (or resume, ``config.resume``) training; returns ``{"step", "out", "checkpoint",
     "model", "last_train", "last_val", "scenes_per_s", "peak_memory_mb", "history",
     "validation", "train_time_s"}`` (history: the logged rows).
 
     Refuses, before any work: a fresh run into a folder that holds a run (:data:`RUN_FILES`), a
     resume from a file without optimiser state, a bad config (``TrainConfig`` checks).
+    ``on_checkpoint(path, step)`` is called on rank 0 after every checkpoint.pt is written (e.g.
+    to copy it where a run that may be cut off keeps its files).
     """
     for name in ("data", "rig"):  # the inputs first: their absence is the likelier mistake
         where = getattr(config, name)
@@ -250,7 +263,7 @@ def train(config: TrainConfig) -> dict:
         device = training_device(cfg.device, dist)
         if dist.any(refused is not None, device):
             raise refused or FileExistsError(f"out: {os.path.abspath(cfg.out)} already holds a training run")
-        run = Run(cfg, ckpt, dist, device)
+        run = Run(cfg, ckpt, dist, device, on_checkpoint)
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
         run.loop()
