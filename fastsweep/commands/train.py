@@ -37,6 +37,12 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--lambda-n", type=nonnegative_float, default=1.0, help="weight of L_normal")
     p.add_argument("--lambda-v", type=positive_float, default=0.5, help="lambda_v of the confidence sigma(lambda_v v_hat)")
     p.add_argument("--base-channels", type=positive_int, default=8, metavar="C", help="C (the paper: 16, 8, 4)")
+    p.add_argument("--variant", choices=("paper", "omnimvs"), default="paper",
+                   help="the paper's network (separable 3D convolutions, ELU, the normal head) or OmniMVS itself")
+    p.add_argument("--in-channels", type=int, choices=(1, 3), default=1, help="1: grey images (OmniMVS), 3: colour")
+    p.add_argument("--no-transfer", action="store_true",
+                   help="sweep straight at half resolution instead of the full-resolution sweep + transfer conv "
+                        "(4x fewer sweep samples; a deviation from the paper)")
     p.add_argument("--num-indices", type=positive_int, default=96, metavar="D", help="inverse-depth hypotheses D")
     p.add_argument("--size", type=size_wh, default="640x160", metavar="WxH", help="equirect output width x height")
     p.add_argument("--image-scale", type=positive_float, default=1.0,
@@ -78,7 +84,8 @@ def config_from_args(args, argv=None):
         out=args.out, steps=args.steps, time_budget_s=args.time_budget, batch_size=args.batch_size, lr=args.lr,
         momentum=args.momentum, weight_decay=args.weight_decay, loss=args.loss, lambda_c=args.lambda_c,
         lambda_h=args.lambda_h, entropy_k=args.entropy_k, lambda_n=args.lambda_n, lambda_v=args.lambda_v,
-        base_channels=args.base_channels, num_indices=args.num_indices, size=args.size,
+        base_channels=args.base_channels, variant=args.variant, in_channels=args.in_channels,
+        transfer=not args.no_transfer, num_indices=args.num_indices, size=args.size,
         image_scale=args.image_scale, rig=args.rig, data=args.data,
         split=None if str(args.split).lower() == "none" else args.split, min_depth=args.min_depth, seed=args.seed,
         scene_pool=args.scene_pool, val_scenes=args.val_scenes, val_every=args.val_every,

@@ -13,7 +13,7 @@ LOSSES = ("conf", "ent", "conf+normal")
 
 # fields of a run that a resumed run takes from its checkpoint (they define the run); the
 # others (how long, how often, where, on what device) come from the new command
-RUN_FIELDS = ("loss", "base_channels", "num_indices", "size", "image_scale", "rig", "data", "split", "min_depth",
+RUN_FIELDS = ("loss", "base_channels", "variant", "in_channels", "transfer", "num_indices", "size", "image_scale", "rig", "data", "split", "min_depth",
               "phi_max_deg", "seed", "scene_pool", "batch_size", "lr", "momentum", "weight_decay", "lambda_c",
               "lambda_h", "entropy_k", "lambda_n", "lambda_v", "val_scenes", "amp")
 
@@ -40,6 +40,9 @@ class TrainConfig:
     lambda_n: float = 1.0
     lambda_v: float = 0.5
     base_channels: int = 8
+    variant: str = "paper"  # or "omnimvs": OmniMVS itself (3x3x3 convolutions, ReLU; no normal head)
+    in_channels: int = 1  # grey, as OmniMVS; 3: colour
+    transfer: bool = True  # False: sweep straight at half resolution (a deviation from the paper)
     num_indices: int = 96
     size: tuple = (160, 640)  # (H, W) of the equirect output
     image_scale: float = 1.0  # synthetic rig's image scale (0.5: 384×400 images of the default rig)
@@ -72,6 +75,13 @@ class TrainConfig:
             raise ValueError(f"loss: expected one of {LOSSES}, got {self.loss!r}")
         if self.amp not in ("none", "bf16"):
             raise ValueError(f"amp: expected 'none' or 'bf16', got {self.amp!r}")
+        if self.variant not in ("paper", "omnimvs"):
+            raise ValueError(f"variant: expected 'paper' or 'omnimvs', got {self.variant!r}")
+        if self.variant == "omnimvs" and self.loss == "conf+normal":
+            raise ValueError("loss: 'conf+normal' needs the normal head, which variant 'omnimvs' does not have "
+                             "(use --loss conf or ent)")
+        if self.in_channels not in (1, 3):
+            raise ValueError(f"in_channels: expected 1 (grey) or 3 (colour), got {self.in_channels!r}")
         if self.ops not in ("fused", "reference"):
             raise ValueError(f"ops: expected 'fused' or 'reference', got {self.ops!r}")
         at_least = {"batch_size": 1, "base_channels": 1, "num_indices": 2, "log_every": 1, "steps": 0,

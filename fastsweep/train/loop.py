@@ -56,7 +56,9 @@ def _resume(cfg: TrainConfig):
                          "checkpoint.pt, or start a new run from scratch")
     cfg = dataclasses.replace(cfg)
     for name in RUN_FIELDS:
-        old, new = saved.get(name), getattr(cfg, name)
+        if name not in saved:  # a field newer than the checkpoint: the run had its default
+            continue
+        old, new = saved[name], getattr(cfg, name)
         if name == "size":
             old = tuple(old)
         if old != new and getattr(TrainConfig, name, None) != new:

@@ -42,7 +42,8 @@ def build_network(cfg: TrainConfig, rig: Rig):
 
     return OmniMVSNet(rig, base_channels=cfg.base_channels, num_indices=cfg.num_indices, size=cfg.size,
                       normals=cfg.loss == "conf+normal", ops=cfg.ops, min_depth=cfg.min_depth,
-                      phi_max_deg=cfg.phi_max_deg, lambda_v=cfg.lambda_v, checkpoint=cfg.activation_checkpoint)
+                      phi_max_deg=cfg.phi_max_deg, lambda_v=cfg.lambda_v, checkpoint=cfg.activation_checkpoint,
+                      variant=cfg.variant, in_channels=cfg.in_channels, transfer=cfg.transfer)
 
 
 class SyntheticSource:
