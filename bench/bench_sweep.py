@@ -466,14 +466,14 @@ def inverse_map_cost(pb: Problem) -> dict:
 
     res = {}
     for mode in ("grid", "rig"):
-        s = (k._grid_sampling(pb.grid, pb.B, pb.K) if mode == "grid"
-             else k._rig_sampling(*pb.rig_tensors, pb.grid.device))
+        s = (k.grid_sampling(pb.grid, pb.B, pb.K) if mode == "grid"
+             else k.rig_sampling(*pb.rig_tensors, pb.grid.device))
         k.clear_inverse_maps()
         torch.cuda.synchronize()
         base = torch.cuda.memory_allocated()
         torch.cuda.reset_peak_memory_stats()
         t = time.perf_counter()
-        rowptr, ent = k.inverse_map(s, pb.h, pb.w)
+        rowptr, ent, _ = k.inverse_map(s, pb.h, pb.w)
         torch.cuda.synchronize()
         res[mode] = {"build_ms": 1e3 * (time.perf_counter() - t),
                      "map_MB": (rowptr.numel() * rowptr.element_size() + ent.numel() * ent.element_size()) / 1e6,

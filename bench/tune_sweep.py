@@ -96,7 +96,7 @@ def compile_check() -> int:
                                   a_h=a["s_h"], a_w=a["s_w"]), flags, f"rig={rig} acc cl={cl}"))
             variants.append(("gather", k._sweep_bwd_gather_kernel, k._BWD_GATHER_TILES,
                              {"DF": "*fp32" if not cl else "*bf16", "GRAD": "*fp32" if not cl else "*bf16",
-                              "ROWPTR": "*i64", "ENT": "*i32", **geo},
+                              "ROWPTR": "*i64", "ENT": "*i32", "OK": "*i32", **geo},
                              dict(K=K, C=C, N=N, HW=HW, W=W, h=h, w=w, BPG=1, NPARAM=45, g_b=K * C * N * HW,
                                   g_c=N * HW, g_n=HW, g_h=W, g_w=1, t_b=a["s_b"], t_k=a["s_k"], t_c=a["s_c"],
                                   t_h=a["s_h"], t_w=a["s_w"]), flags, f"rig={rig} cl={cl}"))
@@ -118,7 +118,7 @@ def compile_check() -> int:
               g_h=W, g_w=1, a_b=K * 7 * h * w, a_k=7 * h * w, a_c=h * w, a_h=w, a_w=1),
          {**a_flags, "COORD64": True}, "grid f64, grad bf16, C = 7"),
         ("gather", k._sweep_bwd_gather_kernel, k._BWD_GATHER_TILES,
-         {"DF": "*fp16", "GRAD": "*fp16", "ROWPTR": "*i64", "ENT": "*i64", **g16},
+         {"DF": "*fp16", "GRAD": "*fp16", "ROWPTR": "*i64", "ENT": "*i64", "OK": "*i32", **g16},
          dict(K=1, C=1, N=7, HW=15, W=5, h=5, w=6, BPG=1, NPARAM=0, g_b=105, g_c=105, g_n=15, g_h=5, g_w=1,
               t_b=30, t_k=30, t_c=30, t_h=6, t_w=1), {**a_flags, "COORD64": False}, "grid f16, K = C = 1"),
         ("keys", k._sweep_keys_kernel, k._POINT_TILES, {"KEYS": "*i64", **g64},
@@ -127,6 +127,11 @@ def compile_check() -> int:
     variants.append(("proj", k._project_kernel, k._POINT_TILES, {"OUT": "*fp32", "CAMS": "*fp64", "Q": "*fp64",
                                                                  "RAYS": "*fp64"},
                      dict(N=N, HW=HW, NPARAM=45), {"NCOEF": 18}, ""))
+    # the inverse map's content fingerprint (one tile: it is a plain read of the geometry)
+    variants.append(("fingerprint", k._fingerprint_kernel, [{"BLOCK": k._FP_BLOCK, "num_warps": 4}],
+                     {"X": "*i32", "PART": "*i64"}, dict(n=2 * K * N * HW), {}, ""))
+    variants.append(("fingerprint", k._fingerprint_sum_kernel, [{"BLOCK": k._FP_PROGRAMS, "num_warps": 4}],
+                     {"PART": "*i64", "OUT": "*i64"}, dict(nparts=k._FP_PROGRAMS - 3), {}, "sum"))
     only = os.environ.get("ONLY")
     for name, kernel, tiles, types, ints, flags, desc in variants:
         if only and name not in only.split(","):

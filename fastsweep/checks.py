@@ -51,6 +51,14 @@ def sweep_features(features) -> torch.Tensor:
     return features
 
 
+def sweep_cameras(features: torch.Tensor) -> torch.Tensor:
+    """``(B, K, C, h, w)`` with K >= 1: the camera-major output's channel count K·C must name C
+    (every other axis may be empty)."""
+    if features.shape[1] < 1:
+        raise ValueError(f"features: expected at least one camera (B, K >= 1, C, h, w), got {_shape(features)}")
+    return features
+
+
 def sweep_args(features, grid) -> tuple[torch.Tensor, torch.Tensor]:
     """Returns features ``(B, K, C, h, w)`` and grid ``(G, K, D, H, W, 2)`` with G ∈ {1, B}."""
     F = sweep_features(features)

@@ -32,6 +32,7 @@ All offsets are int64 (volumes past 2³¹ elements index correctly).
 from __future__ import annotations
 
 import weakref
+from collections import OrderedDict
 
 import torch
 import triton
@@ -179,7 +180,7 @@ def _grid_uv(GRID, point, mask, COORD64: tl.constexpr):
 
 
 @triton.jit
-def _coords(GRID, CAM, q, RAYS, point, pix, mask, RIG: tl.constexpr, COORD64: tl.constexpr,
+def coords(GRID, CAM, q, RAYS, point, pix, mask, RIG: tl.constexpr, COORD64: tl.constexpr,
             NCOEF: tl.constexpr):
     # q: the sphere's inverse depth (mode b; unused in mode a)
     if RIG:
@@ -191,7 +192,7 @@ def _coords(GRID, CAM, q, RAYS, point, pix, mask, RIG: tl.constexpr, COORD64: tl
 
 
 @triton.jit
-def _sphere_q(Q, i, RIG: tl.constexpr):
+def sphere_q(Q, i, RIG: tl.constexpr):
     q = 0.0
     if RIG:
         q = tl.load(Q + i)
@@ -202,7 +203,7 @@ def _sphere_q(Q, i, RIG: tl.constexpr):
 
 
 @triton.jit
-def _taps(u, v, h, w):
+def taps(u, v, h, w):
     """(u, v) -> top-left tap (iu, iv) int32, the four weights float32 (0 outside the map) and
     the four inside flags, in the order (u0, v0), (u0+1, v0), (u0, v0+1), (u0+1, v0+1)."""
     ok = (u == u) & (v == v) & (tl.abs(u) < float("inf")) & (tl.abs(v) < float("inf"))
@@ -233,7 +234,7 @@ def _taps(u, v, h, w):
 
 
 @triton.jit
-def _tap_offset(iu, iv, du: tl.constexpr, dv: tl.constexpr, h, w, s_h, s_w):
+def tap_offset(iu, iv, du: tl.constexpr, dv: tl.constexpr, h, w, s_h, s_w):
     # clamped so that even a masked-off address stays inside the map
     uu = tl.minimum(tl.maximum(iu + du, 0), w - 1).to(tl.int64)
     vv = tl.minimum(tl.maximum(iv + dv, 0), h - 1).to(tl.int64)
@@ -270,7 +271,7 @@ def _row_block(b0, c0, ob, oc, g, k, BPG, C, s_b, s_k, s_c):
 
 
 @triton.jit
-def _point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
+def point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
     # grid = (pixel tiles, sphere chunks, ...); int64 from here on
     pix = tl.program_id(0).to(tl.int64) * BLOCK_P + tl.arange(0, BLOCK_P).to(tl.int64)
     d0 = tl.program_id(1) * BLOCK_D
@@ -284,10 +285,10 @@ def _point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
 @triton.jit
 def _fwd_taps(GRID, CAM, Q, RAYS, point, i, pix, mask_p, h, w, s_h, s_w, RIG: tl.constexpr,
               COORD64: tl.constexpr, NCOEF: tl.constexpr):
-    u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
-    iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
-    return (_tap_offset(iu, iv, 0, 0, h, w, s_h, s_w), _tap_offset(iu, iv, 1, 0, h, w, s_h, s_w),
-            _tap_offset(iu, iv, 0, 1, h, w, s_h, s_w), _tap_offset(iu, iv, 1, 1, h, w, s_h, s_w),
+    u, v = coords(GRID, CAM, sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
+    iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
+    return (tap_offset(iu, iv, 0, 0, h, w, s_h, s_w), tap_offset(iu, iv, 1, 0, h, w, s_h, s_w),
+            tap_offset(iu, iv, 0, 1, h, w, s_h, s_w), tap_offset(iu, iv, 1, 1, h, w, s_h, s_w),
             m00, m01, m10, m11, w00, w01, w10, w11)
 
 
@@ -317,7 +318,7 @@ def _sweep_fwd_kernel(
     kg = tl.program_id(2).to(tl.int64)  # g·K + k
     k = kg % K
     g = kg // K
-    pix, mask_p, d0, d1 = _point_tile(HW, N, BLOCK_P, BLOCK_D)
+    pix, mask_p, d0, d1 = point_tile(HW, N, BLOCK_P, BLOCK_D)
     CAM = CAMS + k * NPARAM
     ob, oc = _row_tile(BLOCK_B, BLOCK_C)
     if C_OUTER:
@@ -375,7 +376,7 @@ def _sweep_bwd_atomic_kernel(
     k = kb // B
     g = b // BPG
     kg = g * K + k
-    pix, mask_p, d0, d1 = _point_tile(HW, N, BLOCK_P, BLOCK_D)
+    pix, mask_p, d0, d1 = point_tile(HW, N, BLOCK_P, BLOCK_D)
     CAM = CAMS + k * NPARAM
     gpix = (pix // W) * g_h + (pix % W) * g_w
     cc = cb * BLOCK_C + tl.arange(0, BLOCK_C).to(tl.int64)
@@ -392,17 +393,17 @@ def _sweep_bwd_atomic_kernel(
     acc2 = acc0
     acc3 = acc0
     for i in range(d0, d1):
-        u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, (kg * N + i) * HW + pix, pix, mask_p, RIG, COORD64,
+        u, v = coords(GRID, CAM, sphere_q(Q, i, RIG), RAYS, (kg * N + i) * HW + pix, pix, mask_p, RIG, COORD64,
                        NCOEF)
-        iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
+        iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
         gr = tl.load(GRAD + (i * g_n + gpix)[:, None] + grow[None, :], mask=m2, other=0.0).to(tl.float32)
-        cur0, live0, acc0 = _run_add(ACC, arow, mc, cur0, live0, acc0, _tap_offset(iu, iv, 0, 0, h, w, a_h, a_w),
+        cur0, live0, acc0 = _run_add(ACC, arow, mc, cur0, live0, acc0, tap_offset(iu, iv, 0, 0, h, w, a_h, a_w),
                                      m00 & mask_p, w00, gr)
-        cur1, live1, acc1 = _run_add(ACC, arow, mc, cur1, live1, acc1, _tap_offset(iu, iv, 1, 0, h, w, a_h, a_w),
+        cur1, live1, acc1 = _run_add(ACC, arow, mc, cur1, live1, acc1, tap_offset(iu, iv, 1, 0, h, w, a_h, a_w),
                                      m01 & mask_p, w01, gr)
-        cur2, live2, acc2 = _run_add(ACC, arow, mc, cur2, live2, acc2, _tap_offset(iu, iv, 0, 1, h, w, a_h, a_w),
+        cur2, live2, acc2 = _run_add(ACC, arow, mc, cur2, live2, acc2, tap_offset(iu, iv, 0, 1, h, w, a_h, a_w),
                                      m10 & mask_p, w10, gr)
-        cur3, live3, acc3 = _run_add(ACC, arow, mc, cur3, live3, acc3, _tap_offset(iu, iv, 1, 1, h, w, a_h, a_w),
+        cur3, live3, acc3 = _run_add(ACC, arow, mc, cur3, live3, acc3, tap_offset(iu, iv, 1, 1, h, w, a_h, a_w),
                                      m11 & mask_p, w11, gr)
     zw = tl.zeros([BLOCK_P], tl.float32)
     zero = tl.zeros([BLOCK_P, BLOCK_C], tl.float32)
@@ -425,19 +426,19 @@ def _sweep_keys_kernel(
 ):
     kg = tl.program_id(2).to(tl.int64)
     k = kg % K
-    pix, mask_p, d0, d1 = _point_tile(HW, N, BLOCK_P, BLOCK_D)
+    pix, mask_p, d0, d1 = point_tile(HW, N, BLOCK_P, BLOCK_D)
     CAM = CAMS + k * NPARAM
     base = kg * h * w
     for i in range(d0, d1):
         point = (kg * N + i) * HW + pix
-        u, v = _coords(GRID, CAM, _sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
-        iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
+        u, v = coords(GRID, CAM, sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
+        iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
         dst = KEYS + point * 4
         ty = KEYS.dtype.element_ty
-        tl.store(dst, tl.where(m00, base + _tap_offset(iu, iv, 0, 0, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
-        tl.store(dst + 1, tl.where(m01, base + _tap_offset(iu, iv, 1, 0, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
-        tl.store(dst + 2, tl.where(m10, base + _tap_offset(iu, iv, 0, 1, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
-        tl.store(dst + 3, tl.where(m11, base + _tap_offset(iu, iv, 1, 1, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
+        tl.store(dst, tl.where(m00, base + tap_offset(iu, iv, 0, 0, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
+        tl.store(dst + 1, tl.where(m01, base + tap_offset(iu, iv, 1, 0, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
+        tl.store(dst + 2, tl.where(m10, base + tap_offset(iu, iv, 0, 1, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
+        tl.store(dst + 3, tl.where(m11, base + tap_offset(iu, iv, 1, 1, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
 
 
 @triton.jit
@@ -446,6 +447,7 @@ def _sweep_bwd_gather_kernel(
     GRAD,  # *any float: incoming gradient (B, K·C, N, H, W), any strides
     ROWPTR,  # *int64: (G·K·h·w + 1) CSR row starts
     ENT,  # *int32/int64: entries ((g·K + k)·N·H·W + point)·4 + tap, sorted by feature pixel
+    OK,  # *int32 (1,): 0 when the map is not the geometry's (see inverse_map): NaN is written
     GRID, CAMS, Q, RAYS,
     K, C, N, HW, W, h, w, BPG, NPARAM,
     g_b, g_c, g_n, g_h, g_w,
@@ -464,6 +466,7 @@ def _sweep_bwd_gather_kernel(
     n_max = tl.max(cnt, 0)
     dst = (offs // w) * t_h + (offs % w) * t_w
     CAM = CAMS + k * NPARAM
+    ok = tl.load(OK) != 0
     ob, oc = _row_tile(BLOCK_B, BLOCK_C)
     for b0 in range(0, BPG, BLOCK_B):
         for c0 in range(0, C, BLOCK_C):
@@ -481,12 +484,13 @@ def _sweep_bwd_gather_kernel(
                 q = 0.0
                 if RIG:
                     q = tl.load(Q + i, mask=me, other=0.0)
-                u, v = _coords(GRID, CAM, q, RAYS, point, pix, me, RIG, COORD64, NCOEF)
-                iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = _taps(u, v, h, w)
+                u, v = coords(GRID, CAM, q, RAYS, point, pix, me, RIG, COORD64, NCOEF)
+                iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
                 wgt = tl.where(tap == 0, w00, tl.where(tap == 1, w01, tl.where(tap == 2, w10, w11)))
                 goff = i * g_n + (pix // W) * g_h + (pix % W) * g_w
                 gr = tl.load(GRAD + goff[:, None] + grow[None, :], mask=me[:, None] & mrows[None, :], other=0.0)
                 acc += wgt[:, None] * gr.to(tl.float32)
+            acc = tl.where(ok, acc, float("nan"))
             tl.store(DF + dst[:, None] + rows[None, :], acc.to(DF.dtype.element_ty), mask=mj[:, None] & mrows[None, :])
 
 
@@ -497,10 +501,10 @@ def _project_kernel(
     NCOEF: tl.constexpr, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr,
 ):
     k = tl.program_id(2).to(tl.int64)
-    pix, mask_p, d0, d1 = _point_tile(HW, N, BLOCK_P, BLOCK_D)
+    pix, mask_p, d0, d1 = point_tile(HW, N, BLOCK_P, BLOCK_D)
     CAM = CAMS + k * NPARAM
     for i in range(d0, d1):
-        u, v = _coords(OUT, CAM, tl.load(Q + i), RAYS, 0, pix, mask_p, True, False, NCOEF)
+        u, v = coords(OUT, CAM, tl.load(Q + i), RAYS, 0, pix, mask_p, True, False, NCOEF)
         point = (k * N + i) * HW + pix
         tl.store(OUT + point * 2, u, mask=mask_p)
         tl.store(OUT + point * 2 + 1, v, mask=mask_p)
@@ -545,7 +549,7 @@ _proj = Tuned(_project_kernel, _POINT_TILES, {"BLOCK_P": 16, "BLOCK_D": 2})
 # ---- where to sample ---------------------------------------------------------------------------
 
 
-class _Sampling:
+class Sampling:
     """Mode (a) or (b), as kernel arguments: pointers, sizes, constexpr flags, cache identity."""
 
     def __init__(self, grid=None, cameras=None, inverse_depths=None, rays=None):
@@ -575,42 +579,43 @@ class _Sampling:
         return self.H * self.W
 
 
-def _grid_sampling(grid: torch.Tensor, B: int, K: int) -> _Sampling:
+def grid_sampling(grid: torch.Tensor, B: int, K: int) -> Sampling:
     if grid.ndim == 5:
         grid = grid.unsqueeze(0)
     if grid.ndim != 6 or grid.shape[1] != K or grid.shape[-1] != 2 or grid.shape[0] not in (1, B):
         raise ValueError(f"grid: expected shape (K={K}, D, H, W, 2) or (B={B}, K, D, H, W, 2), got {tuple(grid.shape)}")
     if grid.shape[0] > 1 and grid.stride(0) == 0:
         grid = grid[:1]  # one grid expanded over the batch: read it once
-    return _Sampling(grid=grid.contiguous())
+    return Sampling(grid=grid.contiguous())
 
 
-def _rig_sampling(cameras, inverse_depths, rays, device) -> _Sampling:
+def rig_sampling(cameras, inverse_depths, rays, device) -> Sampling:
     K = cameras.shape[0] if isinstance(cameras, torch.Tensor) and cameras.ndim == 2 else -1
     checks.sweep_packed_args(cameras, inverse_depths, rays, K, device)
-    return _Sampling(cameras=cameras.contiguous(), inverse_depths=inverse_depths.contiguous(),
+    return Sampling(cameras=cameras.contiguous(), inverse_depths=inverse_depths.contiguous(),
                      rays=rays.contiguous())
 
 
-def _check_device(name: str, t: torch.Tensor) -> None:
+def check_device(name: str, t: torch.Tensor) -> None:
     if t.device.type != "cuda" and not INTERPRET:
         raise RuntimeError(f"{name}: on {t.device} the Triton kernel needs TRITON_INTERPRET=1 set before triton is "
                            "imported (or FASTSWEEP_BACKEND=reference)")
 
 
-def _check_features(F: torch.Tensor) -> None:
+def check_features(F: torch.Tensor) -> None:
     if F.ndim != 5:
         raise ValueError(f"features: expected shape (B, K, C, h, w), got {tuple(F.shape)}")
     if F.dtype not in (torch.float16, torch.bfloat16, torch.float32):
         raise TypeError(f"features: the Triton kernel takes float16/bfloat16/float32 (B, K, C, h, w), got {F.dtype}")
-    _check_device("features", F)
+    checks.sweep_cameras(F)
+    check_device("features", F)
 
 
-def _channels_last(t: torch.Tensor) -> bool:
+def channels_last(t: torch.Tensor) -> bool:
     return t.shape[2] > 1 and t.stride(2) == 1
 
 
-def _launch_accumulating(tuned: Tuned, key, grid, args, flags, acc: torch.Tensor) -> None:
+def launch_accumulating(tuned: Tuned, key, grid, args, flags, acc: torch.Tensor) -> None:
     # Tuned times its candidates on the real arguments, which an accumulating kernel adds into
     # acc once per timing run: when this launch chose a tile, start again from zero.
     n = len(tuned.cache)
@@ -623,10 +628,10 @@ def _launch_accumulating(tuned: Tuned, key, grid, args, flags, acc: torch.Tensor
 # ---- forward launchers -------------------------------------------------------------------------
 
 
-def _forward(F: torch.Tensor, s: _Sampling, out_dtype) -> torch.Tensor:
+def _forward(F: torch.Tensor, s: Sampling, out_dtype) -> torch.Tensor:
     # Traffic: writes the volume once (B·K·C·N·H·W·out elem bytes), reads the features once
     # (taps re-read from L1/L2) and, in mode (a), the grid once (8 bytes a point, float32).
-    _check_features(F)
+    check_features(F)
     B, K, C, h, w = F.shape
     out_dtype = out_dtype or F.dtype
     out = torch.empty((B, K * C, s.N, s.H, s.W), dtype=out_dtype, device=F.device)
@@ -634,7 +639,7 @@ def _forward(F: torch.Tensor, s: _Sampling, out_dtype) -> torch.Tensor:
         return out
     HW = s.HW
     args = (F, out, *s.ptrs, K, C, s.N, HW, h, w, B // s.G, s.nparam, *F.stride())
-    key = (B, K, C, s.N, HW, h, w, s.G, F.dtype, out_dtype, _channels_last(F), *s.flags.values())
+    key = (B, K, C, s.N, HW, h, w, s.G, F.dtype, out_dtype, channels_last(F), *s.flags.values())
     _fwd(key, lambda cfg: (triton.cdiv(HW, cfg["BLOCK_P"]), triton.cdiv(s.N, cfg["BLOCK_D"]), K * s.G), args, s.flags)
     return out
 
@@ -645,14 +650,14 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     (G ∈ {1, B}), any float dtype (float64 grids interpolate in float64), NaN = invalid
     -> ``(B, K·C, N, H, W)`` in ``out_dtype`` (default the features'), accumulated in float32."""
     checks.same_device(features=features, grid=grid)
-    return _forward(features, _grid_sampling(grid, features.shape[0], features.shape[1]), out_dtype)
+    return _forward(features, grid_sampling(grid, features.shape[0], features.shape[1]), out_dtype)
 
 
 def sweep_rig_forward(features: torch.Tensor, cameras: torch.Tensor, inverse_depths: torch.Tensor,
                       rays: torch.Tensor, out_dtype=None) -> torch.Tensor:
     """Mode (b): the points projected in the kernel. cameras ``(K, P)`` float64 (pack_rig),
     inverse_depths ``(N,)`` float64, rays ``(H, W, 3)`` float64 -> ``(B, K·C, N, H, W)``."""
-    s = _rig_sampling(cameras, inverse_depths, rays, features.device)
+    s = rig_sampling(cameras, inverse_depths, rays, features.device)
     if s.K != features.shape[1]:
         raise ValueError(f"cameras: expected K={features.shape[1]} rows like features, got {s.K}")
     return _forward(features, s, out_dtype)
@@ -661,8 +666,8 @@ def sweep_rig_forward(features: torch.Tensor, cameras: torch.Tensor, inverse_dep
 def project_rig(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
     """The coordinates mode (b) samples, written out: ``(K, N, H, W, 2)`` float32 (for tests and
     the GPU check; the sweep itself never stores them)."""
-    s = _rig_sampling(cameras, inverse_depths, rays, cameras.device)
-    _check_device("cameras", cameras)
+    s = rig_sampling(cameras, inverse_depths, rays, cameras.device)
+    check_device("cameras", cameras)
     out = torch.empty((s.K, s.N, s.H, s.W, 2), dtype=torch.float32, device=cameras.device)
     if out.numel():
         HW = s.HW
@@ -675,22 +680,22 @@ def project_rig(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: torch
 # ---- backward launchers ------------------------------------------------------------------------
 
 
-def _new_features(B, K, C, h, w, dtype, channels_last, device) -> torch.Tensor:
+def new_features(B, K, C, h, w, dtype, channels_last, device) -> torch.Tensor:
     if channels_last:
         return torch.empty((B, K, h, w, C), dtype=dtype, device=device).permute(0, 1, 4, 2, 3)
     return torch.empty((B, K, C, h, w), dtype=dtype, device=device)
 
 
-def _backward(grad: torch.Tensor, s: _Sampling, h: int, w: int, dtype, channels_last: bool,
+def _backward(grad: torch.Tensor, s: Sampling, h: int, w: int, dtype, channels_last: bool,
               deterministic: bool, path: str | None = None) -> torch.Tensor:
     if grad.ndim != 5 or grad.shape[1] % s.K or tuple(grad.shape[2:]) != (s.N, s.H, s.W):
         raise ValueError(f"grad: expected shape (B, K·C, {s.N}, {s.H}, {s.W}) with K={s.K}, got {tuple(grad.shape)}")
-    _check_device("grad", grad)
+    check_device("grad", grad)
     B, KC = grad.shape[:2]
     K, C = s.K, KC // s.K
     if s.G not in (1, B):
         raise ValueError(f"grid: expected batch 1 or B={B}, got {s.G}")
-    out = _new_features(B, K, C, h, w, dtype, channels_last, grad.device)
+    out = new_features(B, K, C, h, w, dtype, channels_last, grad.device)
     if out.numel() == 0:
         return out
     if grad.numel() == 0:
@@ -705,16 +710,16 @@ def _backward(grad: torch.Tensor, s: _Sampling, h: int, w: int, dtype, channels_
     return out
 
 
-def _atomic_backward(grad, s: _Sampling, out) -> None:
+def _atomic_backward(grad, s: Sampling, out) -> None:
     # Traffic: reads grad once and the grid once (mode a), adds into a float32 accumulator that
     # stays in L2 per camera (fewer than 4 atomics per grad element, see the module docstring);
     # + zero fill, and a copy when the accumulator is not the output itself.
     B, K, C, h, w = out.shape
-    layout = {"features": _channels_last(out), "channels_last": True, "contiguous": False}[ACC_LAYOUT]
-    if out.dtype == torch.float32 and layout == _channels_last(out):
+    layout = {"features": channels_last(out), "channels_last": True, "contiguous": False}[ACC_LAYOUT]
+    if out.dtype == torch.float32 and layout == channels_last(out):
         acc = out
     else:
-        acc = _new_features(B, K, C, h, w, torch.float32, layout, out.device)
+        acc = new_features(B, K, C, h, w, torch.float32, layout, out.device)
     acc.zero_()
     HW = s.HW
     args = (grad, acc, *s.ptrs, B, K, C, s.N, HW, s.W, h, w, B // s.G, s.nparam, *grad.stride(), *acc.stride())
@@ -726,20 +731,20 @@ def _atomic_backward(grad, s: _Sampling, out) -> None:
             raise ValueError(f"grad: K·B·⌈C/{cfg['BLOCK_C']}⌉ = {z} programs exceed the launch grid (65535)")
         return triton.cdiv(HW, cfg["BLOCK_P"]), triton.cdiv(s.N, cfg["BLOCK_D"]), z
 
-    _launch_accumulating(_bwd_atomic, key, launch_grid, args, s.flags, acc)
+    launch_accumulating(_bwd_atomic, key, launch_grid, args, s.flags, acc)
     if acc is not out:
         out.copy_(acc)
 
 
-def _gather_backward(grad, s: _Sampling, out) -> None:
+def _gather_backward(grad, s: Sampling, out) -> None:
     # Traffic: reads grad once (gathered: each element by its ≤ 4 taps, from L2 after the first),
     # the map (4 bytes a tap + 8 a feature pixel), the grid at every tap (mode a), and writes the
     # feature gradient once.
     B, K, C, h, w = out.shape
-    rowptr, ent = inverse_map(s, h, w)
-    args = (out, grad, rowptr, ent, *s.ptrs, K, C, s.N, s.HW, s.W, h, w, B // s.G, s.nparam, *grad.stride(),
+    rowptr, ent, ok = inverse_map(s, h, w)
+    args = (out, grad, rowptr, ent, ok, *s.ptrs, K, C, s.N, s.HW, s.W, h, w, B // s.G, s.nparam, *grad.stride(),
             *out.stride())
-    key = (B, K, C, s.N, s.HW, h, w, s.G, grad.dtype, out.dtype, _channels_last(out), *s.flags.values())
+    key = (B, K, C, s.N, s.HW, h, w, s.G, grad.dtype, out.dtype, channels_last(out), *s.flags.values())
     _bwd_gather(key, lambda cfg: (triton.cdiv(h * w, cfg["BLOCK_J"]), K * s.G), args, s.flags)
 
 
@@ -753,7 +758,7 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
     if deterministic is None:
         deterministic = torch.are_deterministic_algorithms_enabled()
     K = grid.shape[-5]
-    return _backward(grad, _grid_sampling(grid, grad.shape[0], K), h, w, dtype, channels_last, deterministic, path)
+    return _backward(grad, grid_sampling(grid, grad.shape[0], K), h, w, dtype, channels_last, deterministic, path)
 
 
 def sweep_rig_backward(grad: torch.Tensor, cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: torch.Tensor,
@@ -762,65 +767,175 @@ def sweep_rig_backward(grad: torch.Tensor, cameras: torch.Tensor, inverse_depths
     """Mode (b) backward (see :func:`sweep_backward`); the gather re-projects every tap's point."""
     if deterministic is None:
         deterministic = torch.are_deterministic_algorithms_enabled()
-    s = _rig_sampling(cameras, inverse_depths, rays, grad.device)
+    s = rig_sampling(cameras, inverse_depths, rays, grad.device)
     return _backward(grad, s, h, w, dtype, channels_last, deterministic, path)
 
 
 # ---- the inverse map ---------------------------------------------------------------------------
+# The map depends on the *values* of the grid / rig tensors, and PyTorch cannot say when those
+# change: ``grid.data.copy_(...)``, a NumPy write into a ``torch.from_numpy`` buffer or the refill
+# of a CUDA graph's static input leave the version counter alone (issue 16.5: a key of identity +
+# version handed back the old grid's map). So the cache is keyed on the contents: a fingerprint
+# computed on the device at every lookup, one read of the geometry (8 bytes a point in mode (a);
+# the packed rig, inverse depths and rays in mode (b), a few MB) and a 16-byte copy to the host.
+# Rebuilding at every call instead costs the keys pass (8 B read + 16 B written a point), a stable
+# radix sort of 4 int32 keys a point with int64 values (~400 B a point moved over its passes) and
+# the row search: ~50x the fingerprint's traffic, milliseconds against tens of microseconds at
+# the full-resolution sizes of sweep_conv. The price is one host sync per deterministic backward.
+# Under CUDA-graph capture there can be no sync: the map last found for the same tensors is used
+# and the fingerprint is compared on the device; a replay whose geometry no longer matches the
+# map writes NaN gradients, never silently wrong ones.
+
+
+@triton.jit
+def _fingerprint_kernel(
+    X,  # *int32: the tensor's words
+    n,  # words
+    PART,  # *int64: (programs, 2) partial sums
+    BLOCK: tl.constexpr,
+):
+    # two position-weighted sums of the words, wrapping mod 2^64 (so their order does not matter);
+    # the weights 2i + 1 are odd, so one changed word always changes the first
+    pid = tl.program_id(0)
+    step = tl.num_programs(0).to(tl.int64) * BLOCK
+    h1 = tl.zeros([BLOCK], tl.int64)
+    h2 = tl.zeros([BLOCK], tl.int64)
+    for start in range(pid.to(tl.int64) * BLOCK, n, step):
+        i = start + tl.arange(0, BLOCK).to(tl.int64)
+        m = i < n
+        x = tl.load(X + i, mask=m, other=0).to(tl.int64)
+        y = (x ^ (i * 40503)) * 2654435761
+        h1 += tl.where(m, (x + 1) * (2 * i + 1), 0)
+        h2 += tl.where(m, y ^ (y >> 29), 0)
+    tl.store(PART + pid * 2, tl.sum(h1, 0))
+    tl.store(PART + pid * 2 + 1, tl.sum(h2, 0))
+
+
+@triton.jit
+def _fingerprint_sum_kernel(PART, nparts, OUT, BLOCK: tl.constexpr):
+    h1 = tl.zeros([BLOCK], tl.int64)
+    h2 = tl.zeros([BLOCK], tl.int64)
+    for start in range(0, nparts, BLOCK):
+        j = start + tl.arange(0, BLOCK)
+        m = j < nparts
+        h1 += tl.load(PART + j * 2, mask=m, other=0)
+        h2 += tl.load(PART + j * 2 + 1, mask=m, other=0)
+    tl.store(OUT, tl.sum(h1, 0))
+    tl.store(OUT + 1, tl.sum(h2, 0))
+
+
+_FP_BLOCK, _FP_PROGRAMS = 1024, 256
+
+
+def _words(t: torch.Tensor) -> torch.Tensor:
+    flat = t.contiguous().reshape(-1)
+    if flat.numel() * flat.element_size() % 4 == 0:
+        return flat.view(torch.int32)
+    return flat.view(torch.int16).to(torch.int32)  # 2-byte dtypes of odd length (never a grid)
+
+
+def fingerprint(tensors) -> torch.Tensor:
+    """``(2·len(tensors),)`` int64 on the tensors' device: per tensor, two position-weighted sums
+    of its 32-bit words (wrapping): its contents, whatever its identity or version counter."""
+    device = tensors[0].device
+    out = torch.zeros(2 * len(tensors), dtype=torch.int64, device=device)
+    for j, t in enumerate(tensors):
+        words = _words(t)
+        n = words.numel()
+        if n == 0:
+            continue
+        nprog = min(triton.cdiv(n, _FP_BLOCK), _FP_PROGRAMS)
+        part = torch.empty((nprog, 2), dtype=torch.int64, device=device)
+        _fingerprint_kernel[(nprog,)](words, n, part, BLOCK=_FP_BLOCK)
+        _fingerprint_sum_kernel[(1,)](part, nprog, out[2 * j:], BLOCK=triton.next_power_of_2(nprog))
+    return out
 
 
 class _MapEntry:
-    __slots__ = ("refs", "versions", "rowptr", "ent", "__weakref__")
+    __slots__ = ("fp", "rowptr", "ent", "owners")
+
+    def __init__(self, fp, rowptr, ent):
+        self.fp, self.rowptr, self.ent, self.owners = fp, rowptr, ent, {}
 
 
-_MAPS: dict = {}
+_MAPS: OrderedDict = OrderedDict()  # (meta, fingerprint) -> _MapEntry, least recently used first
 _MAX_MAPS = 4  # maps are large (4 bytes a tap): keep the few grids/rigs in use
+_LAST: OrderedDict = OrderedDict()  # the caller's tensors (identity) -> key of the map last found for them
+_OK: dict = {}  # device -> int32 (1,) ones: "the map matches", when the host has checked it
 
 
 def _root(t: torch.Tensor) -> torch.Tensor:
     # the tensor the caller holds: the op often gets a fresh view of it (the grid unsqueezed to
-    # (1, K, D, H, W, 2)); views share its storage and its version counter
+    # (1, K, D, H, W, 2))
     return t._base if t._base is not None else t
 
 
-def _identity(s: _Sampling, h: int, w: int):
-    try:
-        versions = tuple(t._version for t in s.tensors)
-    except RuntimeError:  # inference tensors keep no version counter: no caching
-        return None, None
-    key = (h, w) + tuple((id(_root(t)), t.data_ptr(), tuple(t.shape), t.stride(), t.dtype, t.device)
-                         for t in s.tensors)
-    return key, versions
+def _capturing() -> bool:
+    return torch.cuda.is_available() and torch.cuda.is_current_stream_capturing()
 
 
-def inverse_map(s: _Sampling, h: int, w: int):
-    """``(rowptr (G·K·h·w + 1,) int64, entries (taps inside the map,) int32/int64)``: for feature
-    pixel j of camera k (grid batch g), the entries ``rowptr[r]:rowptr[r+1]`` (r = (g·K + k)·h·w
-    + j) are ``point·4 + tap`` in increasing order. Cached while the grid / rig tensors live and
-    are not modified in place."""
-    key, versions = _identity(s, h, w)
-    hit = _MAPS.get(key) if key is not None else None
-    if hit is not None and hit.versions == versions and all(r() is _root(t) for r, t in zip(hit.refs, s.tensors)):
-        return hit.rowptr, hit.ent
-    rowptr, ent = _build_inverse_map(s, h, w)
-    if key is not None:
-        entry = _MapEntry()
-        entry.refs = tuple(weakref.ref(_root(t)) for t in s.tensors)
-        entry.versions, entry.rowptr, entry.ent = versions, rowptr, ent
+def _disown(key, tid: int) -> None:
+    # a tensor that used the map was freed: the map goes with the last of them
+    entry = _MAPS.get(key)
+    if entry is not None:
+        entry.owners.pop(tid, None)
+        if not entry.owners:
+            _MAPS.pop(key, None)
+
+
+def _drop(key) -> None:
+    entry = _MAPS.pop(key, None)
+    if entry is not None:
+        for fin in entry.owners.values():
+            fin.detach()
+
+
+def inverse_map(s: Sampling, h: int, w: int):
+    """``(rowptr (G·K·h·w + 1,) int64, entries (taps inside the map,) int32/int64, ok (1,) int32)``:
+    for feature pixel j of camera k (grid batch g), the entries ``rowptr[r]:rowptr[r+1]``
+    (r = (g·K + k)·h·w + j) are ``point·4 + tap`` in increasing order; ``ok`` is 0 where the map
+    does not belong to the tensors' current contents (only under CUDA-graph capture, see above).
+
+    Cached by content (:func:`fingerprint`) while a tensor that used it lives."""
+    fp = fingerprint(s.tensors)
+    meta = (h, w, s.G, s.K, s.N, s.H, s.W, s.rig, fp.device,
+            tuple((tuple(t.shape), t.dtype) for t in s.tensors))
+    ident = (meta, tuple((id(_root(t)), t.data_ptr()) for t in s.tensors))
+    if _capturing():
+        entry = _MAPS.get(_LAST.get(ident))
+        if entry is None:
+            raise RuntimeError("sweep: the deterministic backward cannot build its inverse map inside a CUDA graph "
+                               "capture: run it once before capturing (the map is then found again)")
+        return entry.rowptr, entry.ent, (fp == entry.fp).all().to(torch.int32).reshape(1)
+    key = (meta, tuple(fp.tolist()))
+    entry = _MAPS.get(key)
+    if entry is None:
         while len(_MAPS) >= _MAX_MAPS:
-            _MAPS.pop(next(iter(_MAPS)))
-        _MAPS[key] = entry
-        for t in s.tensors:  # drop the map with the grid it was built from
-            weakref.finalize(_root(t), _MAPS.pop, key, None)
-    return rowptr, ent
+            _drop(next(iter(_MAPS)))
+        entry = _MAPS[key] = _MapEntry(fp, *_build_inverse_map(s, h, w))
+    _MAPS.move_to_end(key)
+    for t in s.tensors:
+        root = _root(t)
+        if id(root) not in entry.owners:
+            entry.owners[id(root)] = weakref.finalize(root, _disown, key, id(root))
+    _LAST[ident] = key
+    _LAST.move_to_end(ident)
+    while len(_LAST) > 8 * _MAX_MAPS:
+        _LAST.popitem(last=False)
+    ok = _OK.get(fp.device)
+    if ok is None:
+        ok = _OK[fp.device] = torch.ones(1, dtype=torch.int32, device=fp.device)
+    return entry.rowptr, entry.ent, ok
 
 
 def clear_inverse_maps() -> None:
     """Free every cached inverse map."""
-    _MAPS.clear()
+    for key in list(_MAPS):
+        _drop(key)
+    _LAST.clear()
 
 
-def _build_inverse_map(s: _Sampling, h: int, w: int):
+def _build_inverse_map(s: Sampling, h: int, w: int):
     # keys (G, K, N, H, W, 4) -> stable sort (the entries of a pixel stay in point order: the
     # gather's summation order) -> row starts by binary search (no atomics: deterministic)
     device = s.ptrs[0].device

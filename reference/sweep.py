@@ -60,7 +60,7 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     G, _, D, H, W, _ = grid.shape
     acc = checks.acc_dtype(features)
     out = features.new_zeros((B, K, C, D * H * W), dtype=acc)
-    for k in range(K):
+    for k in range(K if h * w else 0):  # a map of no pixels has no taps: every sample is 0
         fk = features[:, k].reshape(B, C, h * w).to(acc)
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
@@ -79,7 +79,7 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
     acc = checks.acc_dtype(grad)
     g = grad.reshape(B, K, C, D * H * W).to(acc)
     out = grad.new_zeros((B, K, C, h * w), dtype=acc)
-    for k in range(K):
+    for k in range(K if h * w else 0):  # nothing to scatter into
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
             term = g[:, k] * wgt[:, None, :].to(acc)
@@ -100,7 +100,7 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
     Returns:
         ``(B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels.
     """
-    F = checks.sweep_features(features)
+    F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
     if grid is None:
         rig, q, (H, W), stride, phi_max_deg = checks.sweep_rig_args(F, rig, inverse_depths, size, stride,

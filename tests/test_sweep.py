@@ -274,19 +274,172 @@ def test_inverse_map_is_cached_per_grid_and_rebuilt_after_in_place_change():
     k.clear_inverse_maps()
     h, w = 5, 6
     grid = random_grid(1, 2, 2, 3, h, w).float()
-    s = k._grid_sampling(grid, 1, 1)
+    s = k.grid_sampling(grid, 1, 1)
     a = k.inverse_map(s, h, w)
     assert k.inverse_map(s, h, w)[1] is a[1]
+    assert k.inverse_map(k.grid_sampling(grid.clone(), 1, 1), h, w)[1] is a[1]  # keyed by content
     # every tap inside the map appears once, under the feature pixel it reads
     taps = ref_mod.bilinear_taps(grid.reshape(-1, 2), h, w)
-    rowptr, ent = a
+    rowptr, ent, ok = a
+    assert ok.tolist() == [1]
     assert int(rowptr[-1]) == sum(int(t[2].sum()) for t in taps) == ent.numel()
     for j in range(h * w):
         for e in ent[rowptr[j]:rowptr[j + 1]].tolist():
             idx, _, inside = taps[e % 4]
             assert bool(inside[e // 4]) and int(idx[e // 4]) == j
     grid.mul_(0.5)
-    assert k.inverse_map(k._grid_sampling(grid, 1, 1), h, w)[1] is not a[1]
+    assert k.inverse_map(k.grid_sampling(grid, 1, 1), h, w)[1] is not a[1]
+    k.clear_inverse_maps()
+    rows = k.inverse_map(k.grid_sampling(grid, 1, 1), h, w)[0]
+    del grid, s, a
+    assert not k._MAPS  # the map goes with the last grid that used it
+    assert rows.numel() == h * w + 1
+
+
+@requires_triton
+def test_fingerprint_sees_any_change():
+    from fastsweep.kernels import sweep as k
+
+    x = torch.randn(3, 1000, 2)
+    base = k.fingerprint([x]).tolist()
+    one = x.clone()
+    one.view(-1)[1234] = torch.nextafter(one.view(-1)[1234], torch.tensor(math.inf))  # one ulp of one word
+    swapped = x.clone()
+    swapped.view(-1)[[0, 1]] = x.view(-1)[[1, 0]]  # two words exchanged
+    for y in (one, swapped, x.flip(1)):
+        assert k.fingerprint([y]).tolist() != base
+    assert k.fingerprint([x.clone()]).tolist() == base
+    assert k.fingerprint([x.double(), x.half()]).shape == (4,)
+
+
+@requires_triton
+def test_captured_backward_poisons_a_stale_map(monkeypatch):
+    """Under CUDA-graph capture (simulated: no host sync allowed) the map last found for the same
+    tensors is used, checked on the device: the same grid gives the same bits, a rewritten one NaN."""
+    from fastsweep.kernels import sweep as k
+
+    h, w = 6, 7
+    grid = random_grid(2, 3, 3, 5, h, w).float()
+    g = torch.randn(1, 6, 3, 3, 5)
+    k.clear_inverse_maps()
+    eager = k.sweep_backward(g, grid, h, w, torch.float32, path="gather")
+    monkeypatch.setattr(k, "_capturing", lambda: True)
+    assert torch.equal(k.sweep_backward(g, grid, h, w, torch.float32, path="gather"), eager)
+    grid.data.copy_(random_grid(2, 3, 3, 5, h, w, seed=9))
+    assert k.sweep_backward(g, grid, h, w, torch.float32, path="gather").isnan().all()
+    with pytest.raises(RuntimeError, match="run it once before capturing"):
+        k.sweep_backward(g, grid.clone(), h, w, torch.float32, path="gather")
+
+
+@requires_triton
+@pytest.mark.parametrize("how", ["data_copy", "from_numpy"])
+def test_deterministic_backward_sees_a_grid_rewritten_without_a_version_bump(how, monkeypatch):
+    """Issue 16.5: the grid's memory rewritten where its version counter does not see it
+    (``grid.data.copy_``, a reused ``torch.from_numpy`` buffer): the map of the old grid must not
+    be used (dF of the old grid would come back while the forward uses the new one)."""
+    import numpy as np
+
+    from fastsweep.kernels import sweep as k
+
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    h, w = 6, 7
+    feats = _features(1, 2, 3, h, w, torch.float32).requires_grad_()
+    old, new = (random_grid(2, 3, 3, 5, h, w, seed=s).float() for s in (1, 2))
+    if how == "from_numpy":
+        buf = old.numpy().copy()
+        grid = torch.from_numpy(buf)
+    else:
+        grid = old.clone()
+    g = torch.randn(1, 6, 3, 3, 5, generator=torch.Generator().manual_seed(3))
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        k.clear_inverse_maps()
+        torch.autograd.grad(fs.sweep(feats, grid), feats, g)  # builds and caches the old grid's map
+        version = grid._version
+        if how == "from_numpy":
+            np.copyto(buf, new.numpy())
+        else:
+            grid.data.copy_(new)
+        assert grid._version == version  # the rewrite is invisible to the version counter
+        S = fs.sweep(feats, grid)
+        (dF,) = torch.autograd.grad(S, feats, g)
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    assert torch.equal(S, fs.sweep(feats.detach(), new))  # the forward reads the new grid...
+    ref = ref_mod.sweep_backward(g, new[None], h, w)  # ...and so must the backward
+    tolerance_check("dF", dF, ref, ref_mod.sweep_backward(g.double(), new[None].double(), h, w),
+                    scale=ref_mod.sweep_backward(g.double().abs(), new[None].double(), h, w))
+
+
+@requires_triton
+def test_deterministic_backward_sees_a_rig_rewritten_without_a_version_bump(monkeypatch):
+    from fastsweep.kernels import sweep as k
+
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(2, rig.min_depth)
+    cams, q64, rays = (t.clone() for t in ops_mod.rig_tensors(rig, q, (2, 6), 2, 45.0, "cpu"))
+    turned = fs.Rig(rig.cameras, torch.roll(rig.poses, 1, 0), rig.min_depth)  # each camera at another's pose
+    feats = _features(1, 4, 2, 19, 20, torch.float32).requires_grad_()
+    g = torch.randn(1, 8, 2, 2, 6, generator=torch.Generator().manual_seed(4))
+    prev = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        k.clear_inverse_maps()
+        torch.autograd.grad(ops_mod.sweep_packed(feats, cams, q64, rays), feats, g)
+        cams.data.copy_(ref_mod.pack_rig(turned, 2))
+        (dF,) = torch.autograd.grad(ops_mod.sweep_packed(feats, cams, q64, rays), feats, g)
+    finally:
+        torch.use_deterministic_algorithms(prev)
+    grid = fs.sweep_grid(turned, q, 2, 6, stride=2)[None]
+    tolerance_check("dF", dF, ref_mod.sweep_backward(g, grid, 19, 20),
+                    ref_mod.sweep_backward(g.double(), grid.double(), 19, 20),
+                    scale=ref_mod.sweep_backward(g.double().abs(), grid.double(), 19, 20))
+
+
+# ---- zero-size inputs (issue 16.13) ------------------------------------------------------------
+
+ZERO_AXES = {"B": 0, "C": 1, "h": 2, "w": 3, "D": 4, "H": 5, "W": 6}
+
+
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
+@pytest.mark.parametrize("mode", ["grid", "rig"])
+@pytest.mark.parametrize("axis", list(ZERO_AXES))
+def test_zero_size_inputs(axis, mode, backend, monkeypatch):
+    """Any axis of size 0: the volume and the feature gradient of the right shapes (empty, or all
+    zero where the other axes are not: a 0-pixel map samples nothing), on both paths."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    sizes = [1, 2, 19, 20, 2, 2, 5]  # B, C, h, w, D, H, W
+    sizes[ZERO_AXES[axis]] = 0
+    B, C, h, w, D, H, W = sizes
+    rig = synthetic.default_rig(scale=0.05)
+    feats = torch.randn(B, 4, C, h, w, requires_grad=True)
+    if mode == "rig":
+        if axis in ("D", "H", "W"):  # no spheres or no output pixels: the rig's geometry refuses them
+            name = "inverse_depths" if axis == "D" else "size"
+            with pytest.raises(ValueError, match=name):
+                fs.sweep(feats, rig=rig, inverse_depths=torch.zeros(D, dtype=torch.float64) + 0.1,
+                         size=(H, W), stride=2)
+            return
+        S = fs.sweep(feats, rig=rig, inverse_depths=fs.inverse_depths(D, rig.min_depth), size=(H, W), stride=2)
+    else:
+        S = fs.sweep(feats, random_grid(4, D, H, W, max(h, 1), max(w, 1)).float())
+    assert S.shape == (B, 4 * C, D, H, W) and not S.isnan().any()
+    if h * w == 0:
+        assert not S.any()
+    g = torch.randn(S.shape)
+    (dF,) = torch.autograd.grad(S, feats, g)
+    assert dF.shape == feats.shape and dF.dtype == feats.dtype
+    if D * H * W == 0:
+        assert not dF.any()
+
+
+def test_no_cameras_is_refused():
+    with pytest.raises(ValueError, match=r"features: expected at least one camera"):
+        fs.sweep(torch.zeros(1, 0, 2, 5, 6), torch.zeros(0, 2, 2, 3, 2))
+    with pytest.raises(ValueError, match=r"features: expected at least one camera"):
+        fs.reference.sweep(torch.zeros(1, 0, 2, 5, 6), torch.zeros(0, 2, 2, 3, 2))
 
 
 # ---- mode (b): the rig projected inside the kernel ---------------------------------------------

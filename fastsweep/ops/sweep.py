@@ -274,7 +274,7 @@ def rig_tensors(rig, inverse_depths, size, stride: int = 1, phi_max_deg: float =
 def sweep_packed(features, cameras: Tensor, inverse_depths: Tensor, rays: Tensor, out_dtype=None) -> Tensor:
     """Mode (b) from the packed tensors (:func:`rig_tensors`; what
     :class:`fastsweep.nn.SphericalSweep` keeps as buffers)."""
-    F = checks.sweep_features(features)
+    F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
     checks.sweep_packed_args(cameras, inverse_depths, rays, F.shape[1], F.device)
     if plain_eager(F, cameras, inverse_depths, rays):
@@ -313,7 +313,7 @@ def sweep(features, grid: Tensor | None = None, *, rig=None, inverse_depths=None
         >>> S.shape
         torch.Size([1, 128, 48, 80, 320])
     """
-    F = checks.sweep_features(features)
+    F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
     if grid is None:
         rig, q, size, stride, phi = checks.sweep_rig_args(F, rig, inverse_depths, size, stride, phi_max_deg)
