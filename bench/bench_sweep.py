@@ -133,9 +133,11 @@ def check_projection() -> list[dict]:
     return rows
 
 
-def _random_grid(K, N, H, W, h, w, batch, g):
-    u = torch.rand((batch, K, N, H, W), device=DEVICE, generator=g, dtype=torch.float64) * (w + 3) - 2
-    v = torch.rand((batch, K, N, H, W), device=DEVICE, generator=g, dtype=torch.float64) * (h + 3) - 2
+def random_grid(K, N, H, W, h, w, batch, g):
+    """(batch, K, N, H, W, 2) float32 feature-pixel coordinates on the generator's device: uniform
+    on and past the border of an (h, w) map, with NaN, ±inf, 1e30 and exact border values."""
+    u = torch.rand((batch, K, N, H, W), device=g.device, generator=g, dtype=torch.float64) * (w + 3) - 2
+    v = torch.rand((batch, K, N, H, W), device=g.device, generator=g, dtype=torch.float64) * (h + 3) - 2
     grid = torch.stack([u, v], -1)
     flat = grid.view(-1, 2)
     flat[::7] = math.nan
@@ -193,7 +195,7 @@ def _check_correctness(seed) -> list[dict]:
             if cl:
                 f = f.to(memory_format=torch.channels_last)
             F = f.view(B, K, C, h, w).to(dtype)
-            grid = _random_grid(K, *CHECK["random"], h, w, B, g) if mode == "random_per_batch_grid" else real
+            grid = random_grid(K, *CHECK["random"], h, w, B, g) if mode == "random_per_batch_grid" else real
             odt = out_dtype or dtype
             row = {"dtype": str(dtype).replace("torch.", ""), "out": str(odt).replace("torch.", ""), "cl": cl,
                    "mode": mode}
@@ -315,7 +317,7 @@ def check_int64() -> dict:
 # ---- timing ------------------------------------------------------------------------------------
 
 
-class _Deterministic:
+class Deterministic:
     """torch.use_deterministic_algorithms(True) without its NaN fill of every torch.empty (which
     would add a pass over the 0.6 GB volume to the timed region)."""
 
@@ -418,7 +420,7 @@ def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[
                     nxt = harness.rotating(feats[cl, fdt])
                     _time(row, "fwd", lambda: fwd(nxt()))
             leaves = [f.detach().requires_grad_() for f in feats[cl, fdt]]
-            ctx = _Deterministic() if bwd == "det" else _Setting(ACC_LAYOUT=bwd or "features")
+            ctx = Deterministic() if bwd == "det" else _Setting(ACC_LAYOUT=bwd or "features")
             with ctx:
                 _time(row, "fb", fb_fn(fwd, gs[odt], leaves))
                 if name in ("triton_a", "triton_b", "triton_b_det", "baseline"):
@@ -483,7 +485,7 @@ def inverse_map_cost(pb: Problem) -> dict:
     return res
 
 
-def _part(result, name, fn):
+def part(result, name, fn):
     t = time.time()
     try:
         result[name] = fn()
@@ -501,19 +503,19 @@ def gpu_section(ctx) -> dict:
     from fastsweep.kernels import sweep as k
 
     result = {}
-    _part(result, "projection", check_projection)
-    _part(result, "correctness", check_correctness)
+    part(result, "projection", check_projection)
+    part(result, "correctness", check_correctness)
     pb = Problem(1, 32)
-    _part(result, "determinism", lambda: check_determinism(pb))
-    _part(result, "inverse_map", lambda: inverse_map_cost(pb))
+    part(result, "determinism", lambda: check_determinism(pb))
+    part(result, "inverse_map", lambda: inverse_map_cost(pb))
     del pb
     rows = result["rows"] = []
     for B, C in SIZES:
-        _part(result, f"size_{B}_{C}", lambda: rows.extend(run_size(B, C, ctx.copy_gbs,
+        part(result, f"size_{B}_{C}", lambda: rows.extend(run_size(B, C, ctx.copy_gbs,
                                                                       compile_ref=(B == 1 and not ctx.quick))))
         if B == 1:
-            _part(result, "chosen", lambda: check_chosen(Problem(1, 32)))
-    _part(result, "int64", check_int64)
+            part(result, "chosen", lambda: check_chosen(Problem(1, 32)))
+    part(result, "int64", check_int64)
     result["chosen_configs"] = {name: {str(kk): str(v) for kk, v in t.cache.items()}
                                 for name, t in (("fwd", k._fwd), ("bwd_atomic", k._bwd_atomic),
                                                 ("bwd_gather", k._bwd_gather), ("keys", k._keys))}

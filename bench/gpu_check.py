@@ -35,7 +35,7 @@ import torch  # noqa: E402
 
 from bench import harness  # noqa: E402
 
-SECTIONS = ("confidence", "sweep", "resample", "network")
+SECTIONS = ("confidence", "sweep", "sweep_conv", "resample", "network")
 
 
 def _module(name: str):

@@ -3,6 +3,8 @@
     python bench/tune_sweep.py --compile     # no GPU needed: every candidate x variant for sm_90
     python bench/tune_sweep.py               # on the GPU: every candidate's time (CUDA graphs)
 
+ONLY=fwd,conv_dw (kernel names) and MATCH=<part of the variant's description> pick a subset.
+
 ``--compile`` builds each kernel for an H100 (sm_90, Triton's bundled ptxas) with the integer
 specialisations the benchmark shapes get (strides of 16, unit strides), both modes, contiguous
 and channels-last features, and reports registers, stack (spills) and shared memory from the
@@ -132,9 +134,10 @@ def compile_check() -> int:
                      {"X": "*i32", "PART": "*i64"}, dict(n=2 * K * N * HW), {}, ""))
     variants.append(("fingerprint", k._fingerprint_sum_kernel, [{"BLOCK": k._FP_PROGRAMS, "num_warps": 4}],
                      {"PART": "*i64", "OUT": "*i64"}, dict(nparts=k._FP_PROGRAMS - 3), {}, "sum"))
-    only = os.environ.get("ONLY")
+    variants += sweep_conv_variants()
+    only, match = os.environ.get("ONLY"), os.environ.get("MATCH")
     for name, kernel, tiles, types, ints, flags, desc in variants:
-        if only and name not in only.split(","):
+        if (only and name not in only.split(",")) or (match and match not in desc):
             continue
         for cfg in tiles:
             t = time.time()
@@ -150,6 +153,46 @@ def compile_check() -> int:
                 print(f"{name:6s} {desc:28s} {cfg}: FAILED {type(e).__name__}: {msg[0] if msg else ''}", flush=True)
     print(f"{bad} failures")
     return bad
+
+
+def sweep_conv_variants() -> list:
+    """The fused sweep + transfer convolution's kernels (kernels/sweep_conv.py) at the benchmark
+    size (B = 4, K = 4, 384x400 features, 48 spheres, 160x640 full resolution): both modes, the
+    dot (C = 16, float32 and bfloat16) and FMA (C = 4, 8) paths, channels-last features."""
+    from fastsweep.kernels import sweep_conv as sc
+
+    B, K, h, w, N, H, W = 4, 4, 384, 400, 48, 160, 640
+    H2, W2 = H // 2, W // 2
+    out = []
+    for rig in (False, True):
+        geo = {"GRID": "*fp32", "CAMS": "*fp64", "Q": "*fp64", "RAYS": "*fp64"}
+        base = {"RIG": rig, "COORD64": False, "NCOEF": 18 if rig else 1, "WRAP": True}
+        for C, fdt, cl in ((16, "fp32", False), (16, "bf16", True), (8, "fp32", True), (4, "bf16", False)):
+            dot = C >= 16
+            half = fdt != "fp32"
+            fs_ = (dict(s_b=K * h * w * C, s_k=h * w * C, s_c=1, s_h=w * C, s_w=C) if cl
+                   else dict(s_b=K * C * h * w, s_k=C * h * w, s_c=h * w, s_h=w, s_w=1))
+            gs = dict(g_b=K * C * N * H2 * W2, g_c=N * H2 * W2, g_n=H2 * W2, g_h=W2, g_w=1)
+            sizes = dict(K=K, C=C, CO=C, N=N, H=H, W=W, H2=H2, W2=W2, h=h, w=w, BPG=B, NPARAM=45)
+            bo = sc._block_o(C, dot)
+            flags = {**base, "DOT": dot, "HALF": half, "BLOCK_O": bo}
+            desc = f"rig={rig} C={C} {fdt} cl={cl}"
+            out.append(("conv_fwd", sc._sweep_conv_fwd_kernel, sc._FWD_TILES,
+                        {"F": "*" + fdt, "OUT": "*" + fdt, "WT": "*fp32", "BIAS": "*fp32", **geo},
+                        {**sizes, **fs_}, {**flags, "HAS_BIAS": True}, desc))
+            out.append(("conv_dw", sc._sweep_conv_bwd_dw_kernel, sc._DW_TILES,
+                        {"GRAD": "*" + fdt, "F": "*" + fdt, "PART": "*fp32", **geo},
+                        {**sizes, **fs_, **gs}, {**flags, "BLOCK_C": sc._block_o(C, dot)}, desc))
+            acc = {f"a_{n}": v for n, v in zip("bkchw", fs_.values())}
+            out.append(("conv_atomic", sc._sweep_conv_bwd_atomic_kernel, sc._BWD_ATOMIC_TILES,
+                        {"GRAD": "*" + fdt, "ACC": "*fp32", "WB": "*fp32", **geo},
+                        {"B": B, **sizes, **gs, **acc}, flags, desc))
+            out.append(("conv_gather", sc._sweep_conv_bwd_gather_kernel, sc._BWD_GATHER_TILES,
+                        {"DF": "*" + fdt, "GRAD": "*" + fdt, "WB": "*fp32", "ROWPTR": "*i64", "ENT": "*i32",
+                         "OK": "*i32", **geo},
+                        {**sizes, **gs, **{f"t_{n}": v for n, v in zip("bkchw", fs_.values())}},
+                        {**base, "BLOCK_O": sc._block_o(C, False, 32)}, desc))
+    return out
 
 
 # ---- GPU: time every candidate -----------------------------------------------------------------

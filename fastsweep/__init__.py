@@ -45,7 +45,7 @@ from .geometry import (
     normals_from_index_plane_fit,
     sweep_grid,
 )
-from .ops import resample, softargmax_confidence, sweep
+from .ops import resample, softargmax_confidence, sweep, sweep_conv
 from .types import SoftArgmaxOutput
 
 __version__ = "0.1.0"
@@ -55,6 +55,6 @@ __all__ = [
     "equirect_rays", "inverse_depths", "index_to_inverse_depth", "inverse_depth_to_index",
     "index_to_depth", "depth_to_index", "sweep_grid", "index_to_points", "normals_from_index",
     "normals_from_index_plane_fit",
-    "sweep", "softargmax_confidence", "resample", "SoftArgmaxOutput",
+    "sweep", "softargmax_confidence", "resample", "sweep_conv", "SoftArgmaxOutput",
     "reference", "losses", "metrics",
 ]

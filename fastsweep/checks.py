@@ -76,6 +76,23 @@ def sweep_args(features, grid) -> tuple[torch.Tensor, torch.Tensor]:
     return F, grid
 
 
+def sweep_conv_weight(weight, bias, features: torch.Tensor) -> None:
+    """The transfer convolution of :func:`fastsweep.sweep_conv`: weight ``(C_out, C, 3, 3)`` with
+    the features' C, bias ``(C_out,)`` or None, floating, on the features' device."""
+    C = features.shape[2]
+    check_float("weight", weight, f"(C_out, C={C}, 3, 3)")
+    if weight.ndim != 4 or tuple(weight.shape[1:]) != (C, 3, 3):
+        raise ValueError(f"weight: expected shape (C_out, C={C}, 3, 3) (a 3x3 convolution of the features' "
+                         f"{C} channels), got {_shape(weight)}")
+    if bias is not None:
+        check_float("bias", bias, f"(C_out={weight.shape[0]},) or None")
+        if bias.ndim != 1 or bias.shape[0] != weight.shape[0]:
+            raise ValueError(f"bias: expected shape (C_out={weight.shape[0]},) like weight, or None, got {_shape(bias)}")
+        same_device(features=features, weight=weight, bias=bias)
+    else:
+        same_device(features=features, weight=weight)
+
+
 def sweep_out_dtype(out_dtype, features: torch.Tensor) -> torch.dtype:
     """``out_dtype`` of :func:`fastsweep.sweep`: None -> the features' dtype."""
     if out_dtype is None:

@@ -283,7 +283,7 @@ def point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
 
 
 @triton.jit
-def _fwd_taps(GRID, CAM, Q, RAYS, point, i, pix, mask_p, h, w, s_h, s_w, RIG: tl.constexpr,
+def point_taps(GRID, CAM, Q, RAYS, point, i, pix, mask_p, h, w, s_h, s_w, RIG: tl.constexpr,
               COORD64: tl.constexpr, NCOEF: tl.constexpr):
     u, v = coords(GRID, CAM, sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
     iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
@@ -326,14 +326,14 @@ def _sweep_fwd_kernel(
             for c0 in range(0, C, BLOCK_C):
                 b, cc, mrows, rows = _row_block(b0, c0, ob, oc, g, k, BPG, C, s_b, s_k, s_c)
                 for i in range(d0, d1):
-                    o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = _fwd_taps(
+                    o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = point_taps(
                         GRID, CAM, Q, RAYS, (kg * N + i) * HW + pix, i, pix, mask_p, h, w, s_h, s_w, RIG, COORD64,
                         NCOEF)
                     _fwd_rows(F, OUT, rows, mrows, (((b * K + k) * C + cc) * N + i) * HW, pix, mask_p,
                               o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11)
     else:
         for i in range(d0, d1):
-            o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = _fwd_taps(
+            o00, o01, o10, o11, m00, m01, m10, m11, w00, w01, w10, w11 = point_taps(
                 GRID, CAM, Q, RAYS, (kg * N + i) * HW + pix, i, pix, mask_p, h, w, s_h, s_w, RIG, COORD64, NCOEF)
             for b0 in range(0, BPG, BLOCK_B):
                 for c0 in range(0, C, BLOCK_C):
@@ -346,7 +346,7 @@ def _sweep_fwd_kernel(
 
 
 @triton.jit
-def _run_add(ACC, arow, mc, cur, live, acc, new, new_live, wgt, gr):
+def run_add(ACC, arow, mc, cur, live, acc, new, new_live, wgt, gr):
     # a slot that moves to another feature pixel adds what it summed for the previous one. The
     # offsets stay clamped multiples of the strides (alignment: channels-last accumulators take
     # vector atomics); `live` says whether the slot's pixel lies inside the map.
@@ -354,6 +354,45 @@ def _run_add(ACC, arow, mc, cur, live, acc, new, new_live, wgt, gr):
     tl.atomic_add(ACC + cur[:, None] + arow[None, :], acc, mask=(moved & live)[:, None] & mc[None, :], sem="relaxed")
     contrib = wgt[:, None] * gr
     return new, new_live, tl.where(moved[:, None], contrib, acc + contrib)
+
+
+@triton.jit
+def run_slots(BLOCK_P: tl.constexpr, BLOCK_C: tl.constexpr):
+    # the four tap slots of the run-length scatter: feature-pixel offsets, inside flags, sums
+    off0 = tl.zeros([BLOCK_P], tl.int64)
+    dead = off0 != off0
+    acc = tl.zeros([BLOCK_P, BLOCK_C], tl.float32)
+    return off0, off0, off0, off0, dead, dead, dead, dead, acc, acc, acc, acc
+
+
+@triton.jit
+def run_add_taps(ACC, arow, mc, cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3,
+                 u, v, mask_p, gr, h, w, a_h, a_w):
+    """One point's gradient ``gr (BLOCK_P, BLOCK_C)`` into its four bilinear taps at ``(u, v)``
+    (slots from :func:`run_slots`); ACC is the float32 feature-gradient accumulator."""
+    iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
+    cur0, live0, acc0 = run_add(ACC, arow, mc, cur0, live0, acc0, tap_offset(iu, iv, 0, 0, h, w, a_h, a_w),
+                                m00 & mask_p, w00, gr)
+    cur1, live1, acc1 = run_add(ACC, arow, mc, cur1, live1, acc1, tap_offset(iu, iv, 1, 0, h, w, a_h, a_w),
+                                m01 & mask_p, w01, gr)
+    cur2, live2, acc2 = run_add(ACC, arow, mc, cur2, live2, acc2, tap_offset(iu, iv, 0, 1, h, w, a_h, a_w),
+                                m10 & mask_p, w10, gr)
+    cur3, live3, acc3 = run_add(ACC, arow, mc, cur3, live3, acc3, tap_offset(iu, iv, 1, 1, h, w, a_h, a_w),
+                                m11 & mask_p, w11, gr)
+    return cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3
+
+
+@triton.jit
+def run_flush(ACC, arow, mc, cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3):
+    # what the slots still hold, added at the end of the program's run
+    off0 = tl.zeros_like(cur0)
+    dead = off0 != off0
+    zw = tl.zeros(cur0.shape, tl.float32)
+    zero = tl.zeros_like(acc0)
+    run_add(ACC, arow, mc, cur0, live0, acc0, off0, dead, zw, zero)
+    run_add(ACC, arow, mc, cur1, live1, acc1, off0, dead, zw, zero)
+    run_add(ACC, arow, mc, cur2, live2, acc2, off0, dead, zw, zero)
+    run_add(ACC, arow, mc, cur3, live3, acc3, off0, dead, zw, zero)
 
 
 @triton.jit
@@ -384,33 +423,15 @@ def _sweep_bwd_atomic_kernel(
     grow = b * g_b + (k * C + cc) * g_c
     arow = b * a_b + k * a_k + cc * a_c
     m2 = mask_p[:, None] & mc[None, :]
-    off0 = tl.zeros([BLOCK_P], tl.int64)
-    dead = off0 != off0
-    cur0, cur1, cur2, cur3 = off0, off0, off0, off0
-    live0, live1, live2, live3 = dead, dead, dead, dead
-    acc0 = tl.zeros([BLOCK_P, BLOCK_C], tl.float32)
-    acc1 = acc0
-    acc2 = acc0
-    acc3 = acc0
+    cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3 = run_slots(BLOCK_P, BLOCK_C)
     for i in range(d0, d1):
         u, v = coords(GRID, CAM, sphere_q(Q, i, RIG), RAYS, (kg * N + i) * HW + pix, pix, mask_p, RIG, COORD64,
-                       NCOEF)
-        iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
+                      NCOEF)
         gr = tl.load(GRAD + (i * g_n + gpix)[:, None] + grow[None, :], mask=m2, other=0.0).to(tl.float32)
-        cur0, live0, acc0 = _run_add(ACC, arow, mc, cur0, live0, acc0, tap_offset(iu, iv, 0, 0, h, w, a_h, a_w),
-                                     m00 & mask_p, w00, gr)
-        cur1, live1, acc1 = _run_add(ACC, arow, mc, cur1, live1, acc1, tap_offset(iu, iv, 1, 0, h, w, a_h, a_w),
-                                     m01 & mask_p, w01, gr)
-        cur2, live2, acc2 = _run_add(ACC, arow, mc, cur2, live2, acc2, tap_offset(iu, iv, 0, 1, h, w, a_h, a_w),
-                                     m10 & mask_p, w10, gr)
-        cur3, live3, acc3 = _run_add(ACC, arow, mc, cur3, live3, acc3, tap_offset(iu, iv, 1, 1, h, w, a_h, a_w),
-                                     m11 & mask_p, w11, gr)
-    zw = tl.zeros([BLOCK_P], tl.float32)
-    zero = tl.zeros([BLOCK_P, BLOCK_C], tl.float32)
-    _run_add(ACC, arow, mc, cur0, live0, acc0, off0, dead, zw, zero)
-    _run_add(ACC, arow, mc, cur1, live1, acc1, off0, dead, zw, zero)
-    _run_add(ACC, arow, mc, cur2, live2, acc2, off0, dead, zw, zero)
-    _run_add(ACC, arow, mc, cur3, live3, acc3, off0, dead, zw, zero)
+        cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3 = run_add_taps(
+            ACC, arow, mc, cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3,
+            u, v, mask_p, gr, h, w, a_h, a_w)
+    run_flush(ACC, arow, mc, cur0, cur1, cur2, cur3, live0, live1, live2, live3, acc0, acc1, acc2, acc3)
 
 
 # ---- backward, inverse map + gather (deterministic) --------------------------------------------
@@ -439,6 +460,27 @@ def _sweep_keys_kernel(
         tl.store(dst + 1, tl.where(m01, base + tap_offset(iu, iv, 1, 0, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
         tl.store(dst + 2, tl.where(m10, base + tap_offset(iu, iv, 0, 1, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
         tl.store(dst + 3, tl.where(m11, base + tap_offset(iu, iv, 1, 1, h, w, w, 1), SENTINEL).to(ty), mask=mask_p)
+
+
+@triton.jit
+def map_entry(ENT, start, e, cnt, mj, kg, N, HW, h, w, GRID, CAM, Q, RAYS, RIG: tl.constexpr, COORD64: tl.constexpr,
+              NCOEF: tl.constexpr):
+    """The e-th inverse-map entry of each feature pixel of the block (mask ``mj``): whether it
+    exists, its point's sphere i and output pixel, and the bilinear weight of its tap there
+    (the point re-sampled from the grid or re-projected)."""
+    me = mj & (e < cnt)
+    ent = tl.load(ENT + start + e, mask=me, other=0).to(tl.int64)
+    point = ent // 4
+    tap = ent % 4
+    p = point - kg * N * HW
+    i = p // HW
+    pix = p % HW
+    q = 0.0
+    if RIG:
+        q = tl.load(Q + i, mask=me, other=0.0)
+    u, v = coords(GRID, CAM, q, RAYS, point, pix, me, RIG, COORD64, NCOEF)
+    iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
+    return me, i, pix, tl.where(tap == 0, w00, tl.where(tap == 1, w01, tl.where(tap == 2, w10, w11)))
 
 
 @triton.jit
@@ -474,19 +516,8 @@ def _sweep_bwd_gather_kernel(
             grow = b * g_b + (k * C + cc) * g_c
             acc = tl.zeros([BLOCK_J, BLOCK_B * BLOCK_C], tl.float32)
             for e in range(0, n_max):
-                me = mj & (e < cnt)
-                ent = tl.load(ENT + start + e, mask=me, other=0).to(tl.int64)
-                point = ent // 4
-                tap = ent % 4
-                p = point - kg * N * HW
-                i = p // HW
-                pix = p % HW
-                q = 0.0
-                if RIG:
-                    q = tl.load(Q + i, mask=me, other=0.0)
-                u, v = coords(GRID, CAM, q, RAYS, point, pix, me, RIG, COORD64, NCOEF)
-                iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
-                wgt = tl.where(tap == 0, w00, tl.where(tap == 1, w01, tl.where(tap == 2, w10, w11)))
+                me, i, pix, wgt = map_entry(ENT, start, e, cnt, mj, kg, N, HW, h, w, GRID, CAM, Q, RAYS, RIG, COORD64,
+                                            NCOEF)
                 goff = i * g_n + (pix // W) * g_h + (pix % W) * g_w
                 gr = tl.load(GRAD + goff[:, None] + grow[None, :], mask=me[:, None] & mrows[None, :], other=0.0)
                 acc += wgt[:, None] * gr.to(tl.float32)
@@ -829,6 +860,8 @@ _FP_BLOCK, _FP_PROGRAMS = 1024, 256
 
 def _words(t: torch.Tensor) -> torch.Tensor:
     flat = t.contiguous().reshape(-1)
+    if flat.numel() <= 1:  # "contiguous" whatever its stride (one sphere of q[::2]): the element alone
+        flat = flat.as_strided(flat.shape, (1,))
     if flat.numel() * flat.element_size() % 4 == 0:
         return flat.view(torch.int32)
     return flat.view(torch.int16).to(torch.int32)  # 2-byte dtypes of odd length (never a grid)

@@ -100,6 +100,14 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
     Returns:
         ``(B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels.
     """
+    F, grid, out_dtype = sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype)
+    return sweep_forward(F, grid, out_dtype)
+
+
+def sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype):
+    """The public arguments of the sweep's references, checked: ``(features (B, K, C, h, w),
+    grid (G, K, D, H, W, 2), out_dtype)``; mode (b)'s rig becomes the grid :func:`fastsweep.sweep_grid`
+    computes (float64, rounded to float32)."""
     F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
     if grid is None:
@@ -112,7 +120,7 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
     elif rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
     F, grid = checks.sweep_args(F, grid)
-    return sweep_forward(F, grid, out_dtype)
+    return F, grid, out_dtype
 
 
 # ---- mode (b): the rig as one float64 row per camera -------------------------------------------
@@ -212,5 +220,5 @@ def grid_from_packed(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: 
     return torch.stack(out).to(torch.float32)
 
 
-__all__ = ["bilinear_taps", "sweep_forward", "sweep_backward", "sweep", "pack_rig", "unpack_rig",
+__all__ = ["bilinear_taps", "sweep_forward", "sweep_backward", "sweep", "sweep_inputs", "pack_rig", "unpack_rig",
            "grid_from_packed"]

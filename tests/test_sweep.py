@@ -310,6 +310,10 @@ def test_fingerprint_sees_any_change():
         assert k.fingerprint([y]).tolist() != base
     assert k.fingerprint([x.clone()]).tolist() == base
     assert k.fingerprint([x.double(), x.half()]).shape == (4,)
+    q = torch.arange(4, dtype=torch.float64)
+    for view in (q[1::2][:1], q[1::2], q[:0:2]):  # strided, one element, empty
+        assert k.fingerprint([view]).tolist() == k.fingerprint([view.contiguous().clone()]).tolist()
+    assert k.fingerprint([q[1::2][:1]]).tolist() != k.fingerprint([q[:1]]).tolist()
 
 
 @requires_triton

@@ -1,4 +1,4 @@
-"""The three fused ops, each one registered ``torch.library`` op with its own backward.
+"""The fused ops, each one registered ``torch.library`` op with its own backward.
 
 Layers, as in Liger-Kernel: private ``@triton.jit`` kernels and their launchers in
 ``fastsweep.kernels``; the registered op (CPU kernel = the reference, CUDA kernel = Triton, a
@@ -9,5 +9,6 @@ op); the public function that validates its arguments.
 from .confidence import softargmax_confidence
 from .resample import resample
 from .sweep import sweep
+from .sweep_conv import sweep_conv
 
-__all__ = ["sweep", "softargmax_confidence", "resample"]
+__all__ = ["sweep", "softargmax_confidence", "resample", "sweep_conv"]
