@@ -259,26 +259,28 @@ def check_every_tile(seed=None) -> list[dict]:
 
 
 def check_determinism(pb: Problem) -> dict:
-    """Identical bits: the deterministic dF twice, after rebuilding the inverse map and under
-    another tile; dW and dB (always deterministic) twice and under another tile."""
+    """Identical bits in deterministic mode: dF, dW and dB twice, after rebuilding the inverse
+    map, and with other tiles forced around the call (deterministic mode pins its own: the
+    tuner's timing-based choice must not change the bits)."""
     from fastsweep.kernels import sweep as sk
     from fastsweep.kernels import sweep_conv as k
 
     F = pb.features()
     g = torch.randn(pb.out_shape(), device=DEVICE)
     args = (g, F, *pb.rig_tensors, pb.weight, pb.bias, True)
-    a = k.sweep_conv_rig_backward(*args, path="gather")
-    b = k.sweep_conv_rig_backward(*args, path="gather")
-    sk.clear_inverse_maps()
-    c = k.sweep_conv_rig_backward(*args, path="gather")
-    with k._bwd_gather.forcing(k._BWD_GATHER_TILES[-1]), k._bwd_dw.forcing(k._DW_TILES[-1]):
-        d = k.sweep_conv_rig_backward(*args, path="gather")
+    with Deterministic():
+        a = k.sweep_conv_rig_backward(*args)
+        b = k.sweep_conv_rig_backward(*args)
+        sk.clear_inverse_maps()
+        c = k.sweep_conv_rig_backward(*args)
+        with k._bwd_gather.forcing(k._BWD_GATHER_TILES[-1]), k._bwd_dw.forcing(k._DW_TILES[-1]):
+            d = k.sweep_conv_rig_backward(*args)
     fast = k.sweep_conv_rig_backward(*args, path="atomic")
     res = {"repeat_equal": all(torch.equal(x, y) for x, y in zip(a, b)),
            "rebuilt_map_equal": all(torch.equal(x, y) for x, y in zip(a, c)),
-           "other_tile_equal": all(torch.equal(x, y) for x, y in zip(a, d)),
+           "tiles_pinned_equal": all(torch.equal(x, y) for x, y in zip(a, d)),
            "atomic_vs_gather_dF_max_abs": float((fast[0] - a[0]).abs().max())}
-    res["ok"] = res["repeat_equal"] and res["rebuilt_map_equal"] and res["other_tile_equal"]
+    res["ok"] = res["repeat_equal"] and res["rebuilt_map_equal"] and res["tiles_pinned_equal"]
     print("determinism", res, flush=True)
     return res
 

@@ -1,4 +1,5 @@
-"""Tile candidates of the sweep kernels (kernels/sweep.py): compile them all, or time them all.
+"""Tile candidates of the sweep kernels (kernels/sweep.py, and with ``--compile`` the fused sweep +
+transfer convolution's, kernels/sweep_conv.py): compile them all, or time them all.
 
     python bench/tune_sweep.py --compile     # no GPU needed: every candidate x variant for sm_90
     python bench/tune_sweep.py               # on the GPU: every candidate's time (CUDA graphs)

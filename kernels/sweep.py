@@ -22,9 +22,14 @@ Backward to the features, two paths:
   map. Float atomics make the result's last bits depend on their order.
 * ``gather`` (deterministic, used whenever ``torch.are_deterministic_algorithms_enabled()``): an
   inverse map, for every feature pixel the (point, tap) pairs that read it in a stable-sorted CSR
-  (built on the device once per grid or rig and cached), turns the scatter into a gather that
-  writes every gradient element once, summing in a fixed order (no zero fill). In mode (b) the
-  gather re-projects each point from its index: the map holds 4 bytes per tap, no coordinates.
+  (built on the device and cached by the geometry's contents, see "the inverse map" below), turns
+  the scatter into a gather that writes every gradient element once, summing in a fixed order (no
+  zero fill). In mode (b) the gather re-projects each point from its index: the map holds 4 bytes
+  per tap, no coordinates.
+
+The coordinate, tap and run-length helpers (``coords``, ``point_taps``, ``run_add_taps``,
+``map_entry``, ...) and the inverse map are public: ``kernels/sweep_conv.py`` samples its points
+with them (one projection code for both ops).
 
 All offsets are int64 (volumes past 2³¹ elements index correctly).
 """
@@ -181,7 +186,7 @@ def _grid_uv(GRID, point, mask, COORD64: tl.constexpr):
 
 @triton.jit
 def coords(GRID, CAM, q, RAYS, point, pix, mask, RIG: tl.constexpr, COORD64: tl.constexpr,
-            NCOEF: tl.constexpr):
+           NCOEF: tl.constexpr):
     # q: the sphere's inverse depth (mode b; unused in mode a)
     if RIG:
         rx, ry, rz = _rays(RAYS, pix, mask)
@@ -284,7 +289,7 @@ def point_tile(HW, N, BLOCK_P: tl.constexpr, BLOCK_D: tl.constexpr):
 
 @triton.jit
 def point_taps(GRID, CAM, Q, RAYS, point, i, pix, mask_p, h, w, s_h, s_w, RIG: tl.constexpr,
-              COORD64: tl.constexpr, NCOEF: tl.constexpr):
+               COORD64: tl.constexpr, NCOEF: tl.constexpr):
     u, v = coords(GRID, CAM, sphere_q(Q, i, RIG), RAYS, point, pix, mask_p, RIG, COORD64, NCOEF)
     iu, iv, w00, w01, w10, w11, m00, m01, m10, m11 = taps(u, v, h, w)
     return (tap_offset(iu, iv, 0, 0, h, w, s_h, s_w), tap_offset(iu, iv, 1, 0, h, w, s_h, s_w),

@@ -39,6 +39,8 @@ are int64 (volumes past 2³¹ elements index correctly).
 
 from __future__ import annotations
 
+import contextlib
+
 import torch
 import triton
 import triton.language as tl
@@ -469,6 +471,10 @@ _bwd_atomic = Tuned(_sweep_conv_bwd_atomic_kernel, _BWD_ATOMIC_TILES, {"BLOCK_C"
 _bwd_gather = Tuned(_sweep_conv_bwd_gather_kernel, _BWD_GATHER_TILES, {"BLOCK_C": 16, "BLOCK_J": 16})
 
 
+#: the tiles of deterministic mode (fixed: a timing-based choice could change the bits)
+DETERMINISTIC_TILES = {"dw": _DW_TILES[0], "gather": _BWD_GATHER_TILES[1]}
+
+
 # ---- launchers ---------------------------------------------------------------------------------
 
 
@@ -584,16 +590,19 @@ def _backward(grad: torch.Tensor, F: torch.Tensor, s: sk.Sampling, weight: torch
         if dB is not None:
             dB.copy_(grad.reshape(B, K, Co, -1).sum((0, 1, 3)))
         return dF, dW, dB
-    if dW is not None or dB is not None:
-        _weight_grads(grad, F, s, Co, flags, dW, dB)
-    if dF is not None and dF.numel():
-        path = path or ("gather" if deterministic else FAST_BACKWARD)
-        if path == "gather":
-            _gather_backward(grad, s, wb, flags, dF)
-        elif path == "atomic":
-            _atomic_backward(grad, s, wb, flags, dF)
-        else:
-            raise ValueError(f"path: expected 'atomic' or 'gather', got {path!r}")
+    path = path or ("gather" if deterministic else FAST_BACKWARD)
+    if path not in ("atomic", "gather"):
+        raise ValueError(f"path: expected 'atomic' or 'gather', got {path!r}")
+    with contextlib.ExitStack() as pinned:
+        if deterministic:
+            # the bits must not depend on the tile the tuner's timing picked (in another process,
+            # on another card): the dW partial sums' grouping and the gather's dot run fixed tiles
+            pinned.enter_context(_bwd_dw.forcing(DETERMINISTIC_TILES["dw"]))
+            pinned.enter_context(_bwd_gather.forcing(DETERMINISTIC_TILES["gather"]))
+        if dW is not None or dB is not None:
+            _weight_grads(grad, F, s, Co, flags, dW, dB)
+        if dF is not None and dF.numel():
+            (_gather_backward if path == "gather" else _atomic_backward)(grad, s, wb, flags, dF)
     return dF, dW, dB
 
 
@@ -674,7 +683,8 @@ def sweep_conv_backward(grad, features, grid, weight, bias=None, wrap_x: bool = 
     dtype and layout, dW in the weight's dtype, dB in the bias's (None where ``needs`` says so or
     there is no bias). ``deterministic`` (default ``torch.are_deterministic_algorithms_enabled()``)
     takes the inverse-map gather for dF; ``path`` forces "atomic" or "gather". dW and dB are
-    per-program partial sums and one reduction: deterministic always."""
+    per-program partial sums and one reduction: the same bits run to run always, and, in
+    deterministic mode (which runs :data:`DETERMINISTIC_TILES`), whatever the tuner chose."""
     checks.same_device(grad=grad, grid=grid)
     return _backward(grad, features, sk.grid_sampling(grid, features.shape[0], features.shape[1]), weight, bias,
                      wrap_x, needs, deterministic, path)

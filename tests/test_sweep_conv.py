@@ -240,7 +240,15 @@ def test_every_candidate_tile(C, Co):
             (k._bwd_gather, lambda: k.sweep_conv_backward(g, feats, grid, weight, bias, True, (True, False, False),
                                                           path="gather")[:1], DF))
     for tuned, fn, want in runs:
+        # tiles that are the same program under the interpreter run once: num_warps never matters
+        # there; on the FMA path (C < 16) neither the dot switch nor the forward's dot channel block
+        drop = {"num_warps"} | (set() if C >= 16 else {"MMA"} | ({"BLOCK_C"} if tuned is k._fwd else set()))
+        seen = set()
         for cfg in tuned.configs:
+            program = tuple(sorted((n, v) for n, v in cfg.items() if n not in drop))
+            if program in seen:
+                continue
+            seen.add(program)
             with tuned.forcing(cfg):
                 got = fn()
             for a, (r, r64_, sc) in zip(got, want):
@@ -287,7 +295,7 @@ def test_deterministic_mode_repeats_bits(monkeypatch):
     calls = []
     real = k._gather_backward
     monkeypatch.setattr(k, "_gather_backward", lambda *a: calls.append(1) or real(*a))
-    feats, grid, weight, bias = _inputs(2, 1, 3, 2, 5, 6, 1, 3, 5)
+    feats, grid, weight, bias = _inputs(2, 1, 3, 2, 5, 6, 1, 7, 9)  # 4x5 outputs: several 16-point tiles
     leaves = [t.clone().requires_grad_() for t in (feats, weight, bias)]
 
     def grads():
@@ -301,10 +309,14 @@ def test_deterministic_mode_repeats_bits(monkeypatch):
     try:
         sk.clear_inverse_maps()
         first, second = grads(), grads()
+        # whatever tile the tuner would pick (forced here), deterministic mode runs its own
+        with k._bwd_dw.forcing({"BLOCK_B": 1, "BLOCK_P": 64, "MMA": False, "num_warps": 4}), \
+                k._bwd_gather.forcing({"BLOCK_C": 16, "BLOCK_J": 64, "num_warps": 4}):
+            third = grads()
     finally:
         torch.use_deterministic_algorithms(prev)
-    assert len(calls) == 2
-    assert all(torch.equal(a, b) for a, b in zip(first, second))
+    assert len(calls) == 3
+    assert all(torch.equal(a, b) and torch.equal(a, c) for a, b, c in zip(first, second, third))
     assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(first, fast))
 
 
