@@ -44,7 +44,7 @@ _LAZY = {
     "index_to_inverse_depth": "geometry", "index_to_points": "geometry", "inverse_depth_to_index": "geometry",
     "inverse_depths": "geometry", "normals_from_index": "geometry", "normals_from_index_plane_fit": "geometry",
     "sweep_grid": "geometry",
-    "resample": "ops", "softargmax_confidence": "ops", "sweep": "ops",
+    "resample": "ops", "softargmax_confidence": "ops", "sweep": "ops", "sweep_conv": "ops",
     "SoftArgmaxOutput": "types",
 }
 _SUBMODULES = ("losses", "metrics", "reference", "kernels", "ops", "nn", "cameras", "geometry", "types",
@@ -59,7 +59,7 @@ __all__ = [
     "equirect_rays", "inverse_depths", "index_to_inverse_depth", "inverse_depth_to_index",
     "index_to_depth", "depth_to_index", "sweep_grid", "index_to_points", "normals_from_index",
     "normals_from_index_plane_fit",
-    "sweep", "softargmax_confidence", "resample", "SoftArgmaxOutput",
+    "sweep", "softargmax_confidence", "resample", "sweep_conv", "SoftArgmaxOutput",
     "reference", "losses", "metrics",
 ]
 

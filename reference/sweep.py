@@ -60,7 +60,7 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     G, _, D, H, W, _ = grid.shape
     acc = checks.acc_dtype(features)
     out = features.new_zeros((B, K, C, D * H * W), dtype=acc)
-    for k in range(K):
+    for k in range(K if h * w else 0):  # a map of no pixels has no taps: every sample is 0
         fk = features[:, k].reshape(B, C, h * w).to(acc)
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
@@ -79,7 +79,7 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
     acc = checks.acc_dtype(grad)
     g = grad.reshape(B, K, C, D * H * W).to(acc)
     out = grad.new_zeros((B, K, C, h * w), dtype=acc)
-    for k in range(K):
+    for k in range(K if h * w else 0):  # nothing to scatter into
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
             term = g[:, k] * wgt[:, None, :].to(acc)
@@ -100,7 +100,15 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
     Returns:
         ``(B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels.
     """
-    F = checks.sweep_features(features)
+    F, grid, out_dtype = sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype)
+    return sweep_forward(F, grid, out_dtype)
+
+
+def sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype):
+    """The public arguments of the sweep's references, checked: ``(features (B, K, C, h, w),
+    grid (G, K, D, H, W, 2), out_dtype)``; mode (b)'s rig becomes the grid :func:`fastsweep.sweep_grid`
+    computes (float64, rounded to float32)."""
+    F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
     if grid is None:
         rig, q, (H, W), stride, phi_max_deg = checks.sweep_rig_args(F, rig, inverse_depths, size, stride,
@@ -112,7 +120,7 @@ def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stri
     elif rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
     F, grid = checks.sweep_args(F, grid)
-    return sweep_forward(F, grid, out_dtype)
+    return F, grid, out_dtype
 
 
 # ---- mode (b): the rig as one float64 row per camera -------------------------------------------
@@ -207,5 +215,5 @@ def grid_from_packed(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: 
     return torch.stack(out).to(torch.float32)
 
 
-__all__ = ["bilinear_taps", "sweep_forward", "sweep_backward", "sweep", "pack_rig", "unpack_rig",
+__all__ = ["bilinear_taps", "sweep_forward", "sweep_backward", "sweep", "sweep_inputs", "pack_rig", "unpack_rig",
            "grid_from_packed"]
