@@ -570,17 +570,83 @@ def test_fused_and_reference_agree(frame):
     ref64.load_state_dict(fused.state_dict())
 
     def run(net):
-        out = net(x, masks)
-        grads = torch.autograd.grad(paper_loss(out, gt), list(net.parameters()))
-        return out, torch.cat([g.flatten() for g in grads])
+        out = net(x.to(net.features.out.weight.dtype), masks)
+        return out, torch.autograd.grad(paper_loss(out, gt), list(net.parameters()))
 
     out_r, g_r = run(ref)
     out_64, g_64 = run(ref64)
     out_f, g_f = run(fused)
     for name, a, r, r64 in zip(OmniMVSOutput._fields, out_f, out_r, out_64):
-        tolerance_check(name, a, r, r64)
-    tolerance_check("parameter gradients", g_f, g_r, g_64)
+        tolerance_check(name, a, r, r64, **({"dims": 1} if name == "normals" else {}))
+    # Parameter gradients. In float64 the fused ops (their explicit backward formulas) and
+    # autograd through the references are one computation: equal to float64 rounding, tensor by
+    # tensor (the wiring and the formulas, exactly). In float32 a parameter's gradient is a sum over
+    # every pixel carried back through thirty layers: the reference path itself is off by up to
+    # 8.7e-5 of a tensor's norm (a BN weight of the last feature block), and the two paths'
+    # roundings land on different tensors (the fused path's largest ratio to the reference's error
+    # on the same tensor is 5.6, at 4.8e-6 relative; 2.4 with fs.resample's backward swapped for
+    # autograd through its reference). So each tensor's float32 error is held to twice the
+    # reference path's error at the network's worst tensor, relative to the tensor's norm.
+    fused64 = make_net(rig, seed=3).double()
+    fused64.load_state_dict(fused.state_dict())
+    out_f64, g_f64 = run(fused64)
+    for name, a, r64 in zip(OmniMVSOutput._fields, out_f64, out_64):
+        torch.testing.assert_close(a, r64, rtol=1e-10, atol=1e-12, msg=f"float64 {name}")
+    grads64 = {name: g for (name, _), g in zip(fused.named_parameters(), g_64)}
+
+    def scale(name, g64):
+        # a convolution's bias before training-mode BatchNorm has a gradient that is 0 in exact
+        # arithmetic: its scale is its layer's weight gradient (the same sum, the input a factor)
+        weight = grads64.get(name[: -len("bias")] + "weight") if name.endswith(".bias") else None
+        return weight.norm() if weight is not None and g64.norm() < 1e-9 * weight.norm() else g64.norm()
+
+    names = [n for n, _ in fused.named_parameters()]
+    ref_worst = max(float((r.double() - r64).norm() / scale(n, r64)) for n, r, r64 in zip(names, g_r, g_64))
+    for name, a, a64, r64 in zip(names, g_f, g_f64, g_64):
+        s = scale(name, r64)
+        assert (a64 - r64).norm() <= 1e-10 * s, f"float64 gradient of {name}"
+        err = float((a.double() - r64).norm() / s)
+        assert err <= 2 * ref_worst, f"float32 gradient of {name}: {err:.2e} of its norm > 2 x {ref_worst:.2e}"
     assert not torch.equal(out_f.index, out_64.index.float())  # the float64 run is really another one
+
+
+def test_fused_transfer_path_is_one_sweep_conv(frame, monkeypatch):
+    """With the Triton kernels (CUDA; here FASTSWEEP_BACKEND=triton) the full-resolution sweep and
+    the transfer convolution are one fs.sweep_conv on the packed rig, with the transfer weights:
+    no (B, K·C, D/2, H, W) volume. The op itself is tested against the two steps in
+    tests/test_sweep_conv.py; here the network hands it the right tensors (a stand-in computes the
+    two-step reference from them, so no interpreter run at network size is needed)."""
+    import fastsweep.nn.network as network_module
+    from fastsweep.reference.sweep_conv import sweep_conv as ref_sweep_conv
+
+    rig, images, masks, gt = frame
+    net = make_net(rig)
+    calls = []
+
+    def stand_in(features, weight, bias, cameras, inverse_depths, rays, wrap_x=True, out_dtype=None):
+        calls.append((weight, bias, cameras, inverse_depths, rays, wrap_x))
+        from fastsweep.reference.sweep import grid_from_packed
+
+        return ref_sweep_conv(features, weight, bias, grid=grid_from_packed(cameras, inverse_depths, rays),
+                              wrap_x=wrap_x)
+
+    monkeypatch.setattr(network_module, "sweep_conv_packed", stand_in)
+    f = torch.randn(1, len(rig), net.base_channels, (rig.cameras[0].image_size[0] + 1) // 2,
+                    (rig.cameras[0].image_size[1] + 1) // 2)
+    two_step = net.transfer_sweep(f)  # the CPU path: the sweep, then TransferConv
+    assert not calls
+    monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
+    fused = net.transfer_sweep(f)
+    (w, b, cams, q, rays, wrap), = calls
+    assert w is net.transfer.weight and b is net.transfer.bias and wrap is True
+    assert cams is net.sweep.cameras and q is net.sweep.inverse_depths and rays is net.sweep.rays
+    assert rays.shape[:2] == net.size  # the full resolution is swept
+    assert fused.shape == two_step.shape == (1, len(rig) * net.base_channels, net.num_indices // 2,
+                                             net.size[0] // 2, net.size[1] // 2)
+    torch.testing.assert_close(fused, two_step, rtol=1e-5, atol=1e-5)
+    no_transfer = make_net(rig, transfer=False)
+    monkeypatch.setattr(no_transfer.sweep, "forward", lambda features: torch.zeros(1))
+    assert no_transfer.transfer_sweep(f).shape == (1,) and len(calls) == 1  # transfer=False: the plain sweep
 
 
 def test_gradients_reach_every_parameter(frame):

@@ -34,7 +34,8 @@ import torch
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint as _checkpoint
 
-from fastsweep import checks
+from fastsweep import backend, checks
+from fastsweep.ops.sweep_conv import sweep_conv_packed
 from fastsweep.reference import resample as _ref_resample
 from fastsweep.reference import softargmax_confidence as _ref_softargmax
 from fastsweep.reference import sweep as _ref_sweep
@@ -338,13 +339,19 @@ class OmniMVSNet(nn.Module):
         """The swept volume the hourglass reads: features ``(B, K, C, h/2, w/2)`` ->
         ``(B, K·C, D/2, H/2, W/2)``.
 
-        ``transfer=True``: the sweep at ``(H, W)`` then :class:`TransferConv`. This is the one
-        place the fused ``fs.sweep_conv`` replaces the two steps (``ops="fused"``)::
-
-            fs.sweep_conv(features, self.transfer.weight, self.transfer.bias, rig=self.rig,
-                          inverse_depths=self.sweep.inverse_depths, size=self.size, stride=2,
-                          wrap_x=self.wrap_x)
+        ``transfer=True``: the sweep at ``(H, W)`` then :class:`TransferConv`. With ``ops="fused"``
+        and the Triton kernels (CUDA, or ``FASTSWEEP_BACKEND=triton``) the two are one op,
+        :func:`fastsweep.sweep_conv` on the packed rig: the full-resolution volume is never written
+        or kept for the backward. On the CPU the reference runs the two steps (the same sum).
+        ``transfer=False``: the sweep straight at ``(H/2, W/2)``.
         """
+        fused_op = (self.transfer is not None and self.ops == "fused"
+                    and (backend.use_triton(features) or torch.compiler.is_compiling()))
+        if fused_op:
+            with _scope("fastsweep.sweep_conv"):
+                sw = self.sweep
+                return sweep_conv_packed(features, self.transfer.weight, self.transfer.bias, sw.cameras,
+                                         sw.inverse_depths, sw.rays, wrap_x=self.transfer.wrap_x)
         with _scope("fastsweep.sweep"):
             if self.ops == "fused":
                 S = self.sweep(features)
