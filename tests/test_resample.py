@@ -245,12 +245,38 @@ def check_backward(vols, idx, wrap_x, mode, reductions=None, seed=1):
     g_vols, g_idx = K.resample_backward(g, vols, idx, rs, wrap_x, index_grad_mode=mode)
     r_vols, r_idx = fs.reference.resample_backward(g, vols, idx, rs, wrap_x)
     d_vols, d_idx = fs.reference.resample_backward(g.double(), [v.double() for v in vols], idx.double(), rs, wrap_x)
-    for i, (a, r, r64, v) in enumerate(zip(g_vols, r_vols, d_vols, vols)):
+    s_vols, s_idx = backward_scales(g, vols, idx, rs, wrap_x)
+    for i, (a, r, r64, v, s) in enumerate(zip(g_vols, r_vols, d_vols, vols, s_vols)):
         assert a.dtype == v.dtype and a.shape == v.shape and a.stride() == torch.empty_like(v).stride()
-        tolerance_check(f"g_vols[{i}]", a, r, r64)
+        tolerance_check(f"g_vols[{i}]", a, r, r64, scale=s)
     assert g_idx.dtype == idx.dtype and g_idx.shape == idx.shape
-    tolerance_check("g_index", g_idx, r_idx, d_idx)
+    tolerance_check("g_index", g_idx, r_idx, d_idx, scale=s_idx)
     return g_vols, g_idx
+
+
+def backward_scales(g, vols, idx, rs, wrap_x):
+    """``Σ |terms|`` of each gradient element, in float64: the scale its rounding is judged
+    against (testing.tolerance_check). A voxel of a level at reduction r gathers about r² pixels'
+    gradients of both signs, and the index gradient sums ΣC_i channels' ``g·V·dw``: both cancel,
+    and the kernel's tiles sum them in another order than the reference."""
+    from fastsweep.reference.resample import level_taps
+
+    B, H, W = idx.shape
+    g64 = g.detach().double().abs()
+    i64 = idx.detach().double()
+    s_vols, s_idx, c0 = [], torch.zeros(B, H * W, dtype=torch.float64, device=g.device), 0
+    for vol, r in zip(vols, rs):
+        C = vol.shape[1]
+        gc = g64[:, c0:c0 + C].reshape(B, C, H * W)
+        c0 += C
+        flat = vol.detach().double().abs().reshape(B, C, -1)
+        sv = torch.zeros_like(flat)
+        for t, wgt, dwgt in level_taps(vol.shape, i64, r, wrap_x):
+            e = t[:, None].expand(B, C, -1)
+            sv.scatter_add_(2, e, gc * wgt.abs()[:, None])
+            s_idx += (gc * flat.gather(2, e)).sum(1) * dwgt.abs()
+        s_vols.append(sv.reshape(vol.shape))
+    return s_vols, s_idx.reshape(B, H, W)
 
 
 @requires_triton
