@@ -225,13 +225,19 @@ def test_shipped_model_loader(checkpoints, tmp_path, capsys):
     folder = str(tmp_path / "models")
     with pytest.raises(FileNotFoundError, match="no shipped model 'omnimvs_c4_synthetic'.*no model is installed"):
         models.model_info(folder=folder)
-    ev = {"source": "2 held-out synthetic scenes", "results": {"network": {"measures": {"mae": 3.0}}}}
+    ev = {"source": "2 held-out synthetic scenes",
+          "results": {"network": {"measures": {"mae": 3.0, "rms": 4.5}, "frames": [{"mae": 2.0}, {"mae": 4.0}]}}}
     eval_json = tmp_path / "eval.json"
     eval_json.write_text(json.dumps(ev))
     info = models.package(checkpoints[True], "tiny_test", description="a test model", command="fastsweep train --x",
                           eval_results=str(eval_json), folder=folder)
     assert info.installed and info.recipe["command"] == "fastsweep train --x"
     assert info.measures["network"]["measures"]["mae"] == 3.0 and info.meta["measured_on"] == ev["source"]
+    assert "frames" not in info.measures["network"]  # the per-frame rows stay in the eval JSON
+    # printing the info gives the recipe and the headline measures in a few lines, not the JSON
+    text = repr(info).splitlines()
+    assert text[0] == "tiny_test: a test model" and "fastsweep train --x" in text[1]
+    assert any(ln.strip() == "network: MAE 3.00, RMS 4.50" for ln in text) and len(text) <= 6, text
     assert models.list_models(folder) == ["tiny_test"]
     assert torch.load(info.path, weights_only=True)["optimizer"] is None
     net = models.load_pretrained("tiny_test", folder=folder)

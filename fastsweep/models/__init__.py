@@ -62,6 +62,22 @@ class ModelInfo:
     def installed(self) -> bool:
         return os.path.isfile(self.path)
 
+    def __repr__(self) -> str:
+        """The recipe and the headline measures, a few lines (``meta`` has everything)."""
+        lines = [f"{self.name}: {self.description}", f"  recipe: {self.recipe.get('command', '?')}"]
+        for method, res in self.measures.items():
+            m = res.get("measures", res) if isinstance(res, dict) else {}
+            keys = [("MAE", "mae"), ("RMS", "rms"), (">1%", "over1"), ("AUC c_hat", "auc_c"),
+                    ("normals (head, mean deg)", "head_normal_mean")]
+            text = ", ".join(f"{label} {m[k]:.2f}" for label, k in keys if isinstance(m.get(k), (int, float)))
+            if text:
+                lines.append(f"  {method}: {text}")
+        if self.meta.get("measured_on"):
+            lines.append(f"  measured on: {self.meta['measured_on']}")
+        return "\n".join(lines)
+
+    __str__ = __repr__
+
 
 def list_models(folder: str = FOLDER) -> list:
     """Names of the models whose metadata is in ``folder`` (weights installed or not)."""
@@ -160,6 +176,9 @@ def package(checkpoint: str, name: str, *, description: str, command: str, eval_
         with open(eval_results) as fh:
             eval_results = json.load(fh)
     measures = (eval_results or {}).get("results", eval_results or {})
+    # the headline measures per method; the per-frame rows stay in the eval JSON
+    measures = {k: ({kk: vv for kk, vv in v.items() if kk != "frames"} if isinstance(v, dict) else v)
+                for k, v in measures.items()}
     meta = {
         "name": name,
         "description": description,
