@@ -122,6 +122,22 @@ def test_backward_is_shift_invariant(offset, backend, monkeypatch):
                     scale=confidence_dV_scale(V, gs))
 
 
+@pytest.mark.parametrize("shape", [(0, 8, 4, 4), (1, 8, 0, 4), (1, 8, 4, 0), (0, 1, 0, 0)])
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
+def test_zero_size_batch_and_image_axes(shape, backend, monkeypatch):
+    """Size-0 batch, rows or columns: the six outputs are empty maps of shape (B, H, W) and dV
+    has V's shape, on both paths; D = 0 (no distribution to read) is refused by name."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    V = torch.randn(shape, device=device()).requires_grad_()
+    o = fs.softargmax_confidence(V, 0.5)
+    B, _, H, W = shape
+    assert all(t.shape == (B, H, W) and t.dtype == torch.float32 for t in o), [t.shape for t in o]
+    (dV,) = torch.autograd.grad(o.index.sum() + o.confidence.sum() + o.entropy.sum() + o.expectation.sum(), V)
+    assert dV.shape == V.shape
+    with pytest.raises(ValueError, match=r"V: expected at least one hypothesis \(D >= 1\)"):
+        fs.softargmax_confidence(torch.randn(1, 0, 4, 4, device=device()))
+
+
 def test_reference_conventions_for_nonfinite_and_huge_logits():
     """+inf or NaN response: every output NaN (as torch.softmax gives NaN there); ±3e38 in one
     pixel: finite, and equal to the float64 answer."""
