@@ -164,3 +164,11 @@ def run(prog: str, fn, *args) -> int:
         first = (str(e).strip().splitlines() or [""])[0]
         print(f"{prog}: {type(e).__name__}: {first} (set {DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
         return 1
+
+
+def add_network_options(ap: argparse.ArgumentParser) -> None:
+    """``--device``, ``--ops``, ``--amp``: how a trained network runs (eval and predict alike)."""
+    ap.add_argument("--device", type=device, default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
+    ap.add_argument("--ops", choices=("fused", "reference"), default=None,
+                    help="override the checkpoint's op choice (default: the checkpoint's)")
+    ap.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast the network")

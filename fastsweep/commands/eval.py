@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 import sys
 
-from .args import ArgumentParser, CommandError, device, positive_float, positive_int, run
+from .args import ArgumentParser, CommandError, add_network_options, positive_float, positive_int, run
 
 __all__ = ["build_parser", "main"]
 
@@ -55,10 +55,7 @@ def build_parser() -> ArgumentParser:
     ap.add_argument("--fine-tuned", action="store_true",
                     help="--compare: the paper's fine-tuned networks (Table I; Table II has none)")
     ap.add_argument("--batch-size", type=positive_int, default=1, help="frames per network call")
-    ap.add_argument("--device", type=device, default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
-    ap.add_argument("--ops", choices=("fused", "reference"), default=None,
-                    help="override the checkpoint's op choice (default: the checkpoint's)")
-    ap.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast the network")
+    add_network_options(ap)
     ap.add_argument("--min-depth", type=positive_float, default=None, metavar="M",
                     help="--data: the sweep's nearest depth in metres (default: the dataset's "
                          "omnimvs_sweep_min_depth)")

@@ -18,7 +18,7 @@ import os
 import re
 from typing import Optional
 
-from .args import ArgumentParser, CommandError, device, positive_float, probability, run
+from .args import ArgumentParser, CommandError, add_network_options, positive_float, probability, run
 
 __all__ = ["build_parser", "parse_frames", "main"]
 
@@ -54,10 +54,7 @@ def build_parser() -> ArgumentParser:
     ap.add_argument("--out", default="predict_out", metavar="DIR", help="output folder")
     ap.add_argument("--frames", nargs="+", default=None, metavar="F",
                     help="frame numbers or ranges (1 3-5); default every frame of the capture")
-    ap.add_argument("--device", type=device, default="auto", help="auto (cuda when available), cpu, cuda, cuda:N")
-    ap.add_argument("--ops", choices=("fused", "reference"), default=None,
-                    help="override the checkpoint's op choice (default: the checkpoint's)")
-    ap.add_argument("--amp", choices=("none", "bf16", "fp16"), default="none", help="autocast the network")
+    add_network_options(ap)
     ap.add_argument("--min-depth", type=positive_float, default=None, metavar="M",
                     help="nearest sphere in metres (default: the capture's omnimvs_sweep_min_depth, else the "
                          "checkpoint's)")
