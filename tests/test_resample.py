@@ -261,21 +261,19 @@ def backward_scales(g, vols, idx, rs, wrap_x):
     and the kernel's tiles sum them in another order than the reference."""
     from fastsweep.reference.resample import level_taps
 
+    g64, i64 = g.detach().double().abs(), idx.detach().double()
+    a64 = [v.detach().double().abs() for v in vols]
+    # the trilinear weights are >= 0: the reference's volume gradient of |g| is Σ |g·w|
+    s_vols, _ = fs.reference.resample_backward(g64, a64, i64, rs, wrap_x)
     B, H, W = idx.shape
-    g64 = g.detach().double().abs()
-    i64 = idx.detach().double()
-    s_vols, s_idx, c0 = [], torch.zeros(B, H * W, dtype=torch.float64, device=g.device), 0
-    for vol, r in zip(vols, rs):
+    s_idx, c0 = torch.zeros(B, H * W, dtype=torch.float64, device=g.device), 0
+    for vol, r in zip(a64, rs):
         C = vol.shape[1]
         gc = g64[:, c0:c0 + C].reshape(B, C, H * W)
         c0 += C
-        flat = vol.detach().double().abs().reshape(B, C, -1)
-        sv = torch.zeros_like(flat)
-        for t, wgt, dwgt in level_taps(vol.shape, i64, r, wrap_x):
-            e = t[:, None].expand(B, C, -1)
-            sv.scatter_add_(2, e, gc * wgt.abs()[:, None])
-            s_idx += (gc * flat.gather(2, e)).sum(1) * dwgt.abs()
-        s_vols.append(sv.reshape(vol.shape))
+        flat = vol.reshape(B, C, -1)
+        for t, _, dwgt in level_taps(vol.shape, i64, r, wrap_x):
+            s_idx += (gc * flat.gather(2, t[:, None].expand(B, C, -1))).sum(1) * dwgt.abs()
     return s_vols, s_idx.reshape(B, H, W)
 
 
