@@ -151,7 +151,12 @@ def check_adversarial(D: int = 272, seed=None, device="cuda") -> list[dict]:
     return rows
 
 
-def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
+CONTENDERS = ("triton", "op", "eager", "compile")
+
+
+def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3, contenders=CONTENDERS) -> list[dict]:
+    """Timing rows per (B, D): the ``contenders`` (of :data:`CONTENDERS`) forward and
+    forward + backward, and the Triton op's % of copy bandwidth."""
     rows = []
     ref_fn = fs.reference.softargmax_confidence
     compiled = torch.compile(ref_fn)
@@ -166,6 +171,7 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
         # "op" is the same kernels through the registered torch.library op, as torch.compile sees it
         variants = {"triton": fs.softargmax_confidence, "op": _registered_op,
                     "eager": ref_fn, "compile": compiled}
+        variants = {n: f for n, f in variants.items() if n in contenders}
         row = {"B": B, "D": D}
         for name, fn in variants.items():
             nxt = harness.rotating(Vs)
@@ -206,14 +212,16 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3) -> list[dict]:
         row["triton_fwd_pct_copy"] = 100 * row["triton_fwd_GBs"] / copy_gbs
         row["triton_fb_GBs"] = (fwd_bytes + bwd_bytes) / row["triton_fb_ms"] / 1e6
         row["triton_fb_pct_copy"] = 100 * row["triton_fb_GBs"] / copy_gbs
-        row["fwd_x_compile"] = row["compile_fwd_ms"] / row["triton_fwd_ms"]
-        row["fb_x_compile"] = row["compile_fb_ms"] / row["triton_fb_ms"]
+        if "compile" in variants:
+            row["fwd_x_compile"] = row["compile_fwd_ms"] / row["triton_fwd_ms"]
+            row["fb_x_compile"] = row["compile_fb_ms"] / row["triton_fb_ms"]
         for mode, nbytes in (("fwd", fwd_bytes), ("fb", fwd_bytes + bwd_bytes)):
             t, c = row.get(f"triton_{mode}_graph_ms"), row.get(f"compile_{mode}_graph_ms")
             if t and c:
                 row[f"{mode}_graph_x_compile"] = c / t
                 row[f"triton_{mode}_graph_pct_copy"] = 100 * nbytes / t / 1e6 / copy_gbs
-        row["fwd_x_eager"] = row["eager_fwd_ms"] / row["triton_fwd_ms"]
+        if "eager" in variants:
+            row["fwd_x_eager"] = row["eager_fwd_ms"] / row["triton_fwd_ms"]
         rows.append(row)
         print("row", {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
         del Vs, leaves, dsts
@@ -284,15 +292,27 @@ def profile_fwd_bwd(out_dir: str, B: int = 1) -> str:
     return text
 
 
+def first_check(ctx) -> dict:
+    """The GPU check's first phase: correctness per element on fresh random data (three dtypes,
+    ordinary and extreme pixels apart, common offsets)."""
+    return {"correctness": check_correctness()}
+
+
+def first_timing(ctx) -> dict:
+    """The GPU check's second phase: one timing row, the Triton op at B = 4, D = 96."""
+    return {"first_rows": run(ctx.copy_gbs, [(4, 96)], contenders=("triton",))}
+
+
 def gpu_section(ctx) -> dict:
     """The GPU check's confidence section (bench/gpu_check.py): correctness per element on fresh
-    random data (three dtypes, ordinary and extreme pixels apart), the adversarial cases with
+    random data (unless ``ctx.done`` says :func:`first_check` ran), the adversarial cases with
     every candidate tile of both kernels forced, then the timings (all sizes, or batch 1 and 4
     at D = 96 with ``ctx.quick``), compared with runs 5–6."""
     from fastsweep.kernels import confidence as _k
 
     result = {"card": harness.environment().get("card")}
-    result["correctness"] = check_correctness()
+    if "correctness" not in getattr(ctx, "done", ()):
+        result["correctness"] = check_correctness()
     result["adversarial"] = check_adversarial()
     sizes = [(1, 96), (4, 96)] if ctx.quick else SIZES
     result["rows"] = run(ctx.copy_gbs, sizes)

@@ -444,8 +444,32 @@ def deploy_rows(rig, C, dtype_name, modes, images, ops="fused", transfer=True) -
 # ---- the section -------------------------------------------------------------------------------
 
 
+def first_check(ctx) -> dict:
+    """The GPU check's first phase: the fused network against the reference network (small)."""
+    try:
+        return {"correctness": check_correctness()}
+    except Exception as e:  # noqa: BLE001
+        traceback.print_exc()
+        _cleanup()
+        return {"correctness": [{"ok": False, "error": _error(e)}]}
+
+
+def first_timing(ctx) -> dict:
+    """The GPU check's second phase: one timing row, the paper's training step with the fused
+    ops (C = 16, B = 4, 640×160, D = 96, float32, eager)."""
+    prev_bench = torch.backends.cudnn.benchmark
+    torch.backends.cudnn.benchmark = True
+    try:
+        rig = default_rig(scale=RIG_SCALE)
+        return {"first_train": [train_row(rig, "fused", "float32", "eager", train_data(rig), ctx.out_dir)]}
+    finally:
+        torch.backends.cudnn.benchmark = prev_bench
+        _cleanup()
+
+
 def gpu_section(ctx) -> dict:
-    """The GPU check's network section (bench/gpu_check.py)."""
+    """The GPU check's network section (bench/gpu_check.py); correctness unless ``ctx.done``
+    says :func:`first_check` ran."""
     t0 = time.perf_counter()
     budget = getattr(ctx, "network_budget_s", None) or (QUICK_BUDGET_S if ctx.quick else BUDGET_S)
 
@@ -461,12 +485,8 @@ def gpu_section(ctx) -> dict:
     result["parameters"] = parameter_counts(rig)
     print("parameters", result["parameters"], flush=True)
     try:
-        try:
-            result["correctness"] = check_correctness()
-        except Exception as e:  # noqa: BLE001
-            traceback.print_exc()
-            result["correctness"] = [{"ok": False, "error": _error(e)}]
-            _cleanup()
+        if "correctness" not in getattr(ctx, "done", ()):
+            result.update(first_check(ctx))
 
         data = train_data(rig)
         train = result["train"] = []
@@ -614,6 +634,7 @@ def _cpu_smoke(budget_s: float = 30.0) -> dict:
     numbers mean nothing."""
     import contextlib
     import functools
+    import sys
     import tempfile
     from types import SimpleNamespace
 
@@ -651,8 +672,10 @@ def _cpu_smoke(budget_s: float = 30.0) -> dict:
     DEVICE, BATCH, DEPLOY_CHANNELS, CHECK_RIG_SCALE, RIG_SCALE = "cpu", 2, (2, 3), 1 / 16, 1 / 16
     TRAIN = CHECK = {"base_channels": 2, "num_indices": 32, "size": (32, 64)}
     try:
-        res = gpu_section(SimpleNamespace(copy_gbs=None, out_dir=tempfile.mkdtemp(), quick=False,
-                                          network_budget_s=budget_s))
+        from bench.gpu_check import run_section
+
+        res = run_section(sys.modules[__name__], SimpleNamespace(copy_gbs=None, out_dir=tempfile.mkdtemp(),
+                                                                 quick=False, network_budget_s=budget_s))
         print(summary(res))
         return res
     finally:
@@ -672,6 +695,7 @@ if __name__ == "__main__":
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.cpu_smoke:
-        sys.exit(0 if _cpu_smoke() else 1)
+        res = _cpu_smoke()
+        sys.exit(0 if res and not res.get("phase_errors") else 1)
     res = gpu_section(SimpleNamespace(copy_gbs=None, out_dir=os.environ.get("OUT", "."), quick=args.quick))
     print(summary(res))

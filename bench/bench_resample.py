@@ -282,7 +282,9 @@ def check_every_tile(seed=None) -> list[dict]:
 # ---- timings ------------------------------------------------------------------------------
 
 
-def run(copy_gbs: float, batches=BATCHES, n_sets=None) -> list[dict]:
+def run(copy_gbs: float, batches=BATCHES, n_sets=None, contenders=None) -> list[dict]:
+    """Timing rows per batch: the Triton op and its peers forward and forward + backward
+    (``contenders``: only those names)."""
     compiled = torch.compile(fs.reference.resample, dynamic=False)
     rows = []
     for B in batches:
@@ -310,6 +312,8 @@ def run(copy_gbs: float, batches=BATCHES, n_sets=None) -> list[dict]:
 
         fwd = {"triton": fs.resample, "op": _registered, "baseline": baseline, "compile": compiled}
         for name, fn in fwd.items():
+            if contenders is not None and name not in contenders:
+                continue
             nxt = harness.rotating(list(zip(volsets, idxs)))
 
             def f(fn=fn, nxt=nxt):
@@ -330,6 +334,8 @@ def run(copy_gbs: float, batches=BATCHES, n_sets=None) -> list[dict]:
               "triton_det": (fs.resample, deterministic), "op": (_registered, plain), "baseline": (baseline, plain),
               "compile": (compiled, plain)}
         for name, (fn, ctx) in fb.items():
+            if contenders is not None and name not in contenders:
+                continue
             nxt = harness.rotating(leafsets)
 
             def fb_step(fn=fn, nxt=nxt):
@@ -431,11 +437,25 @@ print("sanitize run done")
 """
 
 
+def first_check(ctx) -> dict:
+    """The GPU check's first phase: the kernels against the reference on fresh random data."""
+    return {"correctness": check_correctness()}
+
+
+def first_timing(ctx) -> dict:
+    """The GPU check's second phase: one timing row, the Triton op at batch 4 beside the
+    grid_sample baseline."""
+    return {"first_rows": run(ctx.copy_gbs, batches=(4,), contenders=("triton", "baseline"))}
+
+
 def gpu_section(ctx) -> dict:
-    """The GPU check's resample section (bench/gpu_check.py)."""
+    """The GPU check's resample section (bench/gpu_check.py); correctness unless ``ctx.done``
+    says :func:`first_check` ran."""
     from fastsweep.kernels import resample as K
 
-    result = {"correctness": check_correctness()}
+    result = {}
+    if "correctness" not in getattr(ctx, "done", ()):
+        result["correctness"] = check_correctness()
     result["tiles_correct"] = check_every_tile()
     result["rows"] = run(ctx.copy_gbs, batches=(4,) if ctx.quick else BATCHES)
     if not ctx.quick:

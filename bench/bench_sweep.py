@@ -361,7 +361,8 @@ def _time(row, name, fn, graph=True):
         row[f"{name}_graph_ms"] = harness.graph_ms(fn)
 
 
-def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[dict]:
+def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True, names=None) -> list[dict]:
+    """Timing rows at batch B, C channels: every contender below (``names``: only those)."""
     pb = Problem(B, C)
     rows = []
     feats = {(cl, dt): [pb.features(dt, cl, seed=s) for s in range(2)]
@@ -399,6 +400,8 @@ def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[
         ("baseline", "baseline", False, f32, f32, None),
     ]
     for name, kind, cl, fdt, odt, bwd in contenders:
+        if names is not None and name not in names:
+            continue
         row = {"B": B, "C": C, "contender": name, "features": f"{str(fdt)[6:]}{' cl' if cl else ''}",
                "out": str(odt).replace("torch.", "")}
         mode = "rig" if kind == "rig" else "grid"
@@ -450,7 +453,7 @@ def run_size(B: int, C: int, copy_gbs: float, compile_ref: bool = True) -> list[
             row["error"] = f"{type(e).__name__}: {e}"
         rows.append(row)
         print("row", {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
-    base = next(r for r in rows if r["contender"] == "baseline")
+    base = next((r for r in rows if r["contender"] == "baseline"), {})
     for r in rows:
         for t in ("fwd", "fb"):
             for how in ("", "_graph"):
@@ -498,13 +501,34 @@ def part(result, name, fn):
     torch.cuda.empty_cache()
 
 
-def gpu_section(ctx) -> dict:
-    """The GPU check's sweep section (bench/gpu_check.py)."""
-    from fastsweep.kernels import sweep as k
-
+def first_check(ctx) -> dict:
+    """The GPU check's first phase: mode (b)'s projection against sweep_grid, and the kernels
+    against the reference on fresh random data."""
     result = {}
     part(result, "projection", check_projection)
     part(result, "correctness", check_correctness)
+    return result
+
+
+def first_timing(ctx) -> dict:
+    """The GPU check's second phase: one timing row, the network's path (mode b, float32) at
+    B = 1, C = 32, beside the grid_sample baseline it is measured against."""
+    result = {}
+    part(result, "first_rows", lambda: run_size(*SIZES[0], ctx.copy_gbs, compile_ref=False,
+                                                names=("triton_b", "baseline")))
+    return result
+
+
+def gpu_section(ctx) -> dict:
+    """The GPU check's sweep section (bench/gpu_check.py); the parts of :func:`first_check`
+    unless ``ctx.done`` says they ran."""
+    from fastsweep.kernels import sweep as k
+
+    result = {}
+    done = getattr(ctx, "done", ())
+    for name, fn in (("projection", check_projection), ("correctness", check_correctness)):
+        if name not in done:
+            part(result, name, fn)
     pb = Problem(1, 32)
     part(result, "determinism", lambda: check_determinism(pb))
     part(result, "inverse_map", lambda: inverse_map_cost(pb))

@@ -363,12 +363,16 @@ CONTENDERS = (
 )
 
 
-def run_size(B: int, C: int, dtype, copy_gbs) -> list[dict]:
+def run_size(B: int, C: int, dtype, copy_gbs, names=None) -> list[dict]:
+    """Timing rows at batch B, C = C_out channels, features in ``dtype``: every contender of
+    :data:`CONTENDERS` (``names``: only those; the two-step path is the ratios' base)."""
     pb = Problem(B, C, dtype)
     feats = [pb.features(seed=s) for s in range(2)]
     g = torch.randn(pb.out_shape(), device=DEVICE).to(dtype)
     rows = []
     for name, fwd, det in CONTENDERS:
+        if names is not None and name not in names:
+            continue
         row = {"B": B, "C": C, "dtype": str(dtype)[6:], "contender": name,
                "floor_fwd_MB": pb.floor_bytes() / 1e6, "floor_fb_MB": pb.floor_bytes(True) / 1e6,
                "full_volume_MB": pb.full_volume_bytes() / 1e6}
@@ -400,13 +404,13 @@ def run_size(B: int, C: int, dtype, copy_gbs) -> list[dict]:
         rows.append(row)
         print("row", {k: round(v, 4) if isinstance(v, float) else v for k, v in row.items()}, flush=True)
         torch.cuda.empty_cache()
-    base = {r["contender"]: r for r in rows}
+    two = {r["contender"]: r for r in rows}.get("two_step", {})
     for r in rows:
         for t in ("fwd", "fb"):
-            a, b = r.get(f"{t}_graph_ms"), base["two_step"].get(f"{t}_graph_ms")
+            a, b = r.get(f"{t}_graph_ms"), two.get(f"{t}_graph_ms")
             if a and b:
                 r[f"{t}_graph_x_two_step"] = b / a
-        a, b = r.get("fb_peak_extra_MB"), base["two_step"].get("fb_peak_extra_MB")
+        a, b = r.get("fb_peak_extra_MB"), two.get("fb_peak_extra_MB")
         if a is not None and b is not None:
             r["fb_peak_saved_MB"] = b - a
     del feats, g, pb
@@ -414,12 +418,30 @@ def run_size(B: int, C: int, dtype, copy_gbs) -> list[dict]:
     return rows
 
 
+def first_check(ctx) -> dict:
+    """The GPU check's first phase: the kernels against the reference on fresh random data."""
+    result = {}
+    part(result, "correctness", check_correctness)
+    return result
+
+
+def first_timing(ctx) -> dict:
+    """The GPU check's second phase: one timing row, the fused op at the paper's size (B = 4,
+    C = 16, float32) beside the two-step path it replaces."""
+    result = {}
+    part(result, "first_rows", lambda: run_size(max(BATCHES), max(CHANNELS), torch.float32, ctx.copy_gbs,
+                                                names=("fused", "two_step")))
+    return result
+
+
 def gpu_section(ctx) -> dict:
-    """The GPU check's sweep_conv section (bench/gpu_check.py): correctness first, then timings."""
+    """The GPU check's sweep_conv section (bench/gpu_check.py): correctness first (unless
+    ``ctx.done`` says :func:`first_check` ran), then timings."""
     from fastsweep.kernels import sweep_conv as k
 
     result = {}
-    part(result, "correctness", check_correctness)
+    if "correctness" not in getattr(ctx, "done", ()):
+        part(result, "correctness", check_correctness)
     part(result, "every_tile", check_every_tile)
     part(result, "determinism", lambda: check_determinism(Problem(1, 16)))
     rows = result["rows"] = []
@@ -538,7 +560,9 @@ def _cpu_dry_run() -> dict:
     try:
         from types import SimpleNamespace
 
-        res = gpu_section(SimpleNamespace(copy_gbs=None, out_dir=".", quick=False))
+        from bench.gpu_check import run_section
+
+        res = run_section(sys.modules[__name__], SimpleNamespace(copy_gbs=None, out_dir=".", quick=False))
         print(summary(res))
         return res
     finally:
@@ -554,7 +578,7 @@ if __name__ == "__main__":
 
     if "--cpu-dry-run" in sys.argv:
         res = _cpu_dry_run()
-        failed = [k_ for k_, v in res.items() if isinstance(v, dict) and "error" in v]
+        failed = [k_ for k_, v in res.items() if isinstance(v, dict) and "error" in v] + list(res.get("phase_errors", {}))
         bad_rows = [r for r in res.get("rows", []) if "error" in r]
         print("dry run:", "FAILED " + str(failed + bad_rows) if failed or bad_rows else "every part ran")
         sys.exit(1 if failed or bad_rows else 0)

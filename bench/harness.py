@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import platform
 
 import torch
@@ -87,5 +88,8 @@ def table(rows: list[dict], cols: list[str]) -> str:
 
 
 def dump(path: str, payload) -> None:
-    with open(path, "w") as fh:
+    """JSON to ``path``, replaced in one step: a run killed mid-write leaves the previous file."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
         json.dump(payload, fh, indent=1, default=str)
+    os.replace(tmp, path)
