@@ -431,12 +431,17 @@ def _tiles(names, rows):
 
 # Candidates for the tuner (kernels/tuning.py), timed once per problem key on the device.
 # Tiles with one pixel and several channels per thread: the eight tap offsets are shared by the
-# thread's channels (sm_90 build: 34–38 instructions per output element, 128–168 registers, no
-# spills; tiles with several pixels per thread need 50–70).
+# thread's channels (sm_90 build: 34–38 instructions per output element; tiles with several pixels
+# per thread need 50–70). bench/compile_kernels.py, every variant: no spills with 32-bit offsets
+# (128–254 registers at the network's five levels); with 64-bit offsets (tensors past 2³¹
+# elements) (32, 16, 2), (32, 32, 4) spill 1380 B and (128, 16, 8) 72 B.
 _FWD_TILES = _tiles(("BLOCK_P", "BLOCK_C", "num_warps"),
                     [(32, 8, 2), (64, 8, 4), (32, 16, 4), (32, 16, 2), (32, 32, 4), (128, 16, 8)])
 # The accumulator holds BLOCK_C·BLOCK_D·2·BLOCK_PIX floats: 32 or 64 per thread here (about 4 or
-# 3 instructions per accumulated value in the sm_90 build, 96–204 registers, no spills). BLOCK_D
+# 3 instructions per accumulated value in the sm_90 build, 69–246 registers; bench/compile_kernels.py,
+# every variant: at most 40 B of spill stores — at the network's five levels 8 B for (64, 8, 2),
+# 36–40 B for (64, 16, 4) in bfloat16 or with the fused index gradient, none for the rest;
+# up to 28 B at other level counts and with 64-bit offsets). BLOCK_D
 # 8 takes the benchmark's smooth map in one chunk per column tile (bands of 4–5 depths, up to 9),
 # 4 in two, at half the channels per thread.
 _BWD_TILES = _tiles(("BLOCK_PIX", "BLOCK_C", "BLOCK_D", "BLOCK_Z", "num_warps"),
