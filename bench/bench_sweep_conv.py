@@ -578,7 +578,8 @@ if __name__ == "__main__":
 
     if "--cpu-dry-run" in sys.argv:
         res = _cpu_dry_run()
-        failed = [k_ for k_, v in res.items() if isinstance(v, dict) and "error" in v] + list(res.get("phase_errors", {}))
+        failed = [k_ for k_, v in res.items() if isinstance(v, dict) and "error" in v]
+        failed += list(res.get("phase_errors", {}))
         bad_rows = [r for r in res.get("rows", []) if "error" in r]
         print("dry run:", "FAILED " + str(failed + bad_rows) if failed or bad_rows else "every part ran")
         sys.exit(1 if failed or bad_rows else 0)

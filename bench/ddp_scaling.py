@@ -35,8 +35,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import dataclasses
-import glob
 import json
 import os
 import sys
@@ -204,8 +202,8 @@ def throughput(dist, device, amp: str, sizes: dict, per_rank: int, warmup: int, 
         row["render_share"] = row["render_s"] / row["step_s"]
         _print(dist, "row", _round({k: v for k, v in row.items() if k != "config"}))
         if profile:
-            row["profile_ms"] = profile_step(lambda: step(warmup + 2 * steps), device,
-                                             os.path.join(out_dir, f"profile_ddp_w{dist.world}_{amp}_rank{dist.rank}.txt"))
+            name = f"profile_ddp_w{dist.world}_{amp}_rank{dist.rank}.txt"
+            row["profile_ms"] = profile_step(lambda: step(warmup + 2 * steps), device, os.path.join(out_dir, name))
             _print(dist, "   profile ms (rank 0):", _round(row["profile_ms"]))
         del run
     return row
@@ -306,8 +304,10 @@ def main(argv=None):
             raise SystemExit(f"--table: {missing[0]}: no such file")
         print(table(args.table))
         return 0
-    if args.steps < 1 or args.warmup < 0:
-        raise SystemExit(f"--steps: expected >= 1 (and --warmup >= 0), got {args.steps} ({args.warmup})")
+    if args.steps < 1:
+        raise SystemExit(f"--steps: expected a positive number of timed steps, got {args.steps}")
+    if args.warmup < 0:
+        raise SystemExit(f"--warmup: expected a number of steps >= 0, got {args.warmup}")
     amps = [a.strip() for a in args.amp.split(",") if a.strip()]
     if not amps or any(a not in ("none", "bf16") for a in amps):
         raise SystemExit(f"--amp: expected some of none, bf16, got {args.amp!r}")
