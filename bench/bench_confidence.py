@@ -217,9 +217,10 @@ def run(copy_gbs: float, sizes=SIZES, n_rot: int = 3, contenders=CONTENDERS) -> 
             row["fb_x_compile"] = row["compile_fb_ms"] / row["triton_fb_ms"]
         for mode, nbytes in (("fwd", fwd_bytes), ("fb", fwd_bytes + bwd_bytes)):
             t, c = row.get(f"triton_{mode}_graph_ms"), row.get(f"compile_{mode}_graph_ms")
+            if t:  # the first phase's row has no compile beside it, but its % of copy
+                row[f"triton_{mode}_graph_pct_copy"] = 100 * nbytes / t / 1e6 / copy_gbs
             if t and c:
                 row[f"{mode}_graph_x_compile"] = c / t
-                row[f"triton_{mode}_graph_pct_copy"] = 100 * nbytes / t / 1e6 / copy_gbs
         if "eager" in variants:
             row["fwd_x_eager"] = row["eager_fwd_ms"] / row["triton_fwd_ms"]
         rows.append(row)
