@@ -581,10 +581,10 @@ def _build_index(i: int) -> dict:
 
 
 def build_all(builds: list[Build], jobs: int = 1, echo=print) -> list[dict]:
-    """Every build, ``jobs`` at a time (forked workers share the recorded launches); each row is
-    echoed as it lands."""
-    rows = []
+    """Every build's row, in the builds' order, ``jobs`` at a time (forked workers share the
+    recorded launches); each row is echoed as it lands."""
     if jobs <= 1:
+        rows = []
         for b in builds:
             rows.append(build(b))
             echo(format_row(rows[-1]))
@@ -594,9 +594,11 @@ def build_all(builds: list[Build], jobs: int = 1, echo=print) -> list[dict]:
 
     _PLAN[:] = builds
     with cf.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork")) as ex:
-        for fut in cf.as_completed([ex.submit(_build_index, i) for i in range(len(builds))]):
-            rows.append(fut.result())
-            echo(format_row(rows[-1]))
+        futures = {ex.submit(_build_index, i): i for i in range(len(builds))}
+        rows = [None] * len(builds)
+        for fut in cf.as_completed(futures):
+            rows[futures[fut]] = fut.result()
+            echo(format_row(rows[futures[fut]]))
     return rows
 
 
@@ -695,9 +697,20 @@ def table(rows) -> str:
             w[0], w[1], w[2] = max(w[0], r["regs"]), max(w[1], r["spill_stores"]), w[2] + 1
     lines = ["| kernel | variant | tile | registers | spill stores B | stack B | shared B | all variants built: "
              "most registers / spill stores (variants) |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in rows:
-        if "regs" not in r or r["scenario"] not in BENCH_SCENARIOS:
+    order = {name: i for i, name in enumerate(dict.fromkeys(r["kernel"] for r in rows))}
+    tuned = tuned_of_kernels()
+
+    def place(r):  # kernel, then benchmark variant, then the candidate's place in its list
+        tiles = tuned[r["kernel"]].configs if r["kernel"] in tuned else []
+        return (order[r["kernel"]], BENCH_SCENARIOS.index(r["scenario"]) if r["scenario"] in BENCH_SCENARIOS else -1,
+                tiles.index(r["tile"]) if r["tile"] in tiles else -1)
+
+    seen = set()
+    for r in sorted(rows, key=place):
+        key = (r["kernel"], r["scenario"], json.dumps(r["tile"]))
+        if "regs" not in r or r["scenario"] not in BENCH_SCENARIOS or key in seen:
             continue
+        seen.add(key)
         tile = " ".join(f"{k.replace('BLOCK_', '')}={int(v) if isinstance(v, bool) else v}"
                         for k, v in r["tile"].items())
         w = worst[(r["kernel"], json.dumps(r["tile"]))]
