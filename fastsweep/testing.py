@@ -17,7 +17,7 @@ import torch
 
 __all__ = ["max_err", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases", "confidence_check",
            "masked_prefixes", "confidence_forward_reports", "confidence_scales", "confidence_dV_scale",
-           "confidence_saved_maps"]
+           "confidence_saved_maps", "parameter_gradient_scales"]
 
 # 32 float32 units of the element's scale: a float32 kernel's chunked online sums differ from the
 # reference's reduction order by up to 13 units (measured under the interpreter, whose tl.sum adds
@@ -412,3 +412,64 @@ def confidence_dV_scale(V, grads, lambda_v: float = 0.5, given_maps: bool = Fals
                       + (lambda_v * (1 - 2 * c) * gc).abs() * (1 + dev).abs() * sm["confidence"])
                  + dV.abs() * sm["log_s"])
     return torch.where(torch.isfinite(s), s, torch.zeros_like(s))
+
+
+def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[list, list]:
+    """Each parameter's gradient and the size of what it is summed from, in one backward.
+
+    A parameter's gradient is a sum over every pixel (and batch row) of products of a layer's
+    input and its output's gradient; where the terms cancel — a BatchNorm weight, a bias before
+    training-mode BatchNorm — the result is far smaller than its terms, and its rounding error
+    relative to the result says nothing about the arithmetic (it moved 30-fold between inputs 1e-3
+    apart, and more between CPUs). The tolerance rule's scale for such a sum is Σ|terms|: here, for
+    every module holding parameters, the gradient of ``Σ |g| · module(|x|)`` (x its input, g its
+    output's gradient; the modules are linear in their parameters for a fixed input) and, for a
+    BatchNorm, ``Σ |g|·|x̂|`` and ``Σ |g|`` (x̂ normalised as its forward normalises: the batch's
+    statistics in training mode, the running ones in eval mode).
+
+    Args:
+        model: the network, best in float64 (the scales are then exact sums).
+        loss_of_model: ``model -> scalar loss``, running the model's forward once.
+
+    Returns:
+        ``(grads, scales)``: lists in ``model.parameters()`` order, each tensor of its parameter's
+        shape and dtype; a module called more than once adds its calls' terms.
+    """
+    calls = []
+
+    def record(module, inputs, output):
+        rec = {"module": module, "x": inputs[0].detach()}
+        calls.append(rec)
+        output.register_hook(lambda g: rec.__setitem__("g", g.detach()))
+
+    holders = [m for m in model.modules() if any(True for _ in m.parameters(recurse=False))]
+    hooks = [m.register_forward_hook(record) for m in holders]
+    try:
+        params = list(model.parameters())
+        grads = torch.autograd.grad(loss_of_model(model), params)
+    finally:
+        for h in hooks:
+            h.remove()
+    terms = {}
+    for rec in calls:
+        m, x, g = rec["module"], rec["x"], rec["g"].abs()
+        own = dict(m.named_parameters(recurse=False))
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            dims = [0, *range(2, x.dim())]
+            if m.training or m.running_mean is None:
+                mean, var = x.mean(dims, keepdim=True), x.var(dims, unbiased=False, keepdim=True)
+            else:
+                shape = [1, -1] + [1] * (x.dim() - 2)
+                mean, var = m.running_mean.view(shape), m.running_var.view(shape)
+            x_hat = ((x - mean) / torch.sqrt(var + m.eps)).abs()
+            parts = {"weight": (g * x_hat).sum(dims), "bias": g.sum(dims)}
+        else:
+            with torch.enable_grad():
+                parts = dict(zip(own, torch.autograd.grad((m(x.abs()) * g).sum(), list(own.values()),
+                                                          allow_unused=True)))
+        for name, t in parts.items():
+            if t is not None and name in own:
+                key = id(own[name])
+                terms[key] = terms.get(key, 0) + t.detach()
+    scales = [terms.get(id(p), torch.zeros_like(p)) for p in params]
+    return list(grads), scales

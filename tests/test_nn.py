@@ -16,6 +16,7 @@ import fastsweep as fs
 import fastsweep.nn.network as network_module
 import fastsweep.nn.resample as resample_module
 from conftest import tolerance_check
+from fastsweep.testing import parameter_gradient_scales
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model, save_checkpoint
 from fastsweep.models import convert_omnimvs, omnimvs_config
@@ -574,39 +575,40 @@ def test_fused_and_reference_agree(frame):
         return out, torch.autograd.grad(paper_loss(out, gt), list(net.parameters()))
 
     out_r, g_r = run(ref)
-    out_64, g_64 = run(ref64)
+    outputs = []
+    g_64, terms = parameter_gradient_scales(ref64, lambda net: paper_loss(outputs.append(net(x.double(), masks))
+                                                                          or outputs[-1], gt))
+    out_64 = outputs[0]
     out_f, g_f = run(fused)
     for name, a, r, r64 in zip(OmniMVSOutput._fields, out_f, out_r, out_64):
         tolerance_check(name, a, r, r64, **({"dims": 1} if name == "normals" else {}))
     # Parameter gradients. In float64 the fused ops (their explicit backward formulas) and
     # autograd through the references are one computation: equal to float64 rounding, tensor by
-    # tensor (the wiring and the formulas, exactly). In float32 a parameter's gradient is a sum over
-    # every pixel carried back through thirty layers: the reference path itself is off by up to
-    # 8.7e-5 of a tensor's norm (a BN weight of the last feature block), and the two paths'
-    # roundings land on different tensors (the fused path's largest ratio to the reference's error
-    # on the same tensor is 5.6, at 4.8e-6 relative; 2.4 with fs.resample's backward swapped for
-    # autograd through its reference). So each tensor's float32 error is held to twice the
-    # reference path's error at the network's worst tensor, relative to the tensor's norm.
+    # tensor (the wiring and the formulas, exactly). In float32 a parameter's gradient is a sum
+    # over every pixel carried back through thirty layers, whose terms cancel at BatchNorm weights
+    # and the biases before them: relative to the result, one path's error at such a tensor moved
+    # 30-fold between inputs 1e-3 apart and the two paths' worst tensors were 2.2x apart on one
+    # CPU and not on another (issue 25). Relative to Σ|terms| of each tensor's gradient (the
+    # tolerance rule's scale; fastsweep.testing.parameter_gradient_scales) the errors are the
+    # arithmetic's own: over eight inputs the fused path's worst tensor was 0.98-1.02x the
+    # reference path's worst, while a 1e-4 relative error injected into the gradient entering
+    # fs.resample's or fs.softargmax_confidence's backward lands 2.6x and 24x over the bound below.
+    # So each tensor's float32 error, relative to its terms, is held to twice the reference path's
+    # worst such error in this run.
     fused64 = make_net(rig, seed=3).double()
     fused64.load_state_dict(fused.state_dict())
     out_f64, g_f64 = run(fused64)
     for name, a, r64 in zip(OmniMVSOutput._fields, out_f64, out_64):
         torch.testing.assert_close(a, r64, rtol=1e-10, atol=1e-12, msg=f"float64 {name}")
-    grads64 = {name: g for (name, _), g in zip(fused.named_parameters(), g_64)}
-
-    def scale(name, g64):
-        # a convolution's bias before training-mode BatchNorm has a gradient that is 0 in exact
-        # arithmetic: its scale is its layer's weight gradient (the same sum, the input a factor)
-        weight = grads64.get(name[: -len("bias")] + "weight") if name.endswith(".bias") else None
-        return weight.norm() if weight is not None and g64.norm() < 1e-9 * weight.norm() else g64.norm()
-
     names = [n for n, _ in fused.named_parameters()]
-    ref_worst = max(float((r.double() - r64).norm() / scale(n, r64)) for n, r, r64 in zip(names, g_r, g_64))
-    for name, a, a64, r64 in zip(names, g_f, g_f64, g_64):
-        s = scale(name, r64)
+    scales = [float(t.norm()) for t in terms]
+    assert min(scales) > 0, "every parameter's gradient has terms"
+    ref_worst = max(float((r.double() - r64).norm()) / s for r, r64, s in zip(g_r, g_64, scales))
+    assert 0 < ref_worst < 1e-4  # float32 rounding, not a broken reference
+    for name, a, a64, r64, s in zip(names, g_f, g_f64, g_64, scales):
         assert (a64 - r64).norm() <= 1e-10 * s, f"float64 gradient of {name}"
-        err = float((a.double() - r64).norm() / s)
-        assert err <= 2 * ref_worst, f"float32 gradient of {name}: {err:.2e} of its norm > 2 x {ref_worst:.2e}"
+        err = float((a.double() - r64).norm()) / s
+        assert err <= 2 * ref_worst, f"float32 gradient of {name}: {err:.2e} of its terms > 2 x {ref_worst:.2e}"
     assert not torch.equal(out_f.index, out_64.index.float())  # the float64 run is really another one
 
 

@@ -253,3 +253,31 @@ def test_report_names_the_worst_element():
     assert not rep["ok"] and rep["worst_index"] == (6,) and rep["worst_ratio"] > 10
     assert tolerance_report(r64.float(), r64.float(), r64)["ok"]
     assert REL_FLOOR == 32 * U
+
+
+def test_parameter_gradient_scales_are_sums_of_absolute_terms():
+    """Σ|terms| of each parameter's gradient, checked against the sums written out: a 1x1
+    convolution's weight Σ|g_o||x_i| over pixels, its bias Σ|g_o|; a training-mode BatchNorm's
+    weight Σ|g||x̂|, its bias Σ|g|; and a module called twice adds both calls' terms."""
+    from fastsweep.testing import parameter_gradient_scales
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(3, 4, 1).double()
+    bn = torch.nn.BatchNorm2d(4).double()
+    x = torch.randn(2, 3, 5, 6, dtype=torch.float64)
+    grads, scales = parameter_gradient_scales(torch.nn.Sequential(conv, bn),
+                                              lambda m: (m(x) ** 3).sum() + 0.5 * conv(x).sum())
+    y = conv(x).detach().requires_grad_()
+    z = bn(y)
+    mean, var = y.mean((0, 2, 3), keepdim=True), y.var((0, 2, 3), unbiased=False, keepdim=True)
+    x_hat = (y - mean) / torch.sqrt(var + bn.eps)
+    g_bn = 3 * z.detach() ** 2  # the gradient reaching bn's output
+    g_conv = torch.autograd.grad((z ** 3).sum(), y)[0]  # ... and conv's, on the first call
+    torch.testing.assert_close(scales[2], (g_bn * x_hat.abs()).sum((0, 2, 3)).detach())
+    torch.testing.assert_close(scales[3], g_bn.sum((0, 2, 3)))
+    # the second call's output gradient is 0.5 everywhere
+    w_terms = torch.einsum("nohw,nihw->oi", g_conv.abs(), x.abs()) + 0.5 * x.abs().sum((0, 2, 3))
+    torch.testing.assert_close(scales[0], w_terms.view_as(conv.weight))
+    torch.testing.assert_close(scales[1], g_conv.abs().sum((0, 2, 3)) + 0.5 * 2 * 5 * 6)
+    assert all((s >= g.abs() - 1e-12).all() for s, g in zip(scales, grads))  # |Σ t| <= Σ |t|
+    assert (scales[1] > 10 * grads[1].abs()).all()  # a bias before BatchNorm: terms that cancel
