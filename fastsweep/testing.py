@@ -17,7 +17,7 @@ import torch
 
 __all__ = ["max_err", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases", "confidence_check",
            "masked_prefixes", "confidence_forward_reports", "confidence_scales", "confidence_dV_scale",
-           "confidence_saved_maps", "parameter_gradient_scales"]
+           "confidence_saved_maps", "parameter_gradient_scales", "gradients_check"]
 
 # 32 float32 units of the element's scale: a float32 kernel's chunked online sums differ from the
 # reference's reduction order by up to 13 units (measured under the interpreter, whose tl.sum adds
@@ -473,3 +473,34 @@ def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[li
                 terms[key] = terms.get(key, 0) + t.detach()
     scales = [terms.get(id(p), torch.zeros_like(p)) for p in params]
     return list(grads), scales
+
+
+def gradients_check(names, grads, grads_same_dtype, grads64, scales, factor: float = 2.0) -> float:
+    """The tolerance rule for a network's parameter gradients: every tensor's error against the
+    float64 run, relative to Σ|terms| of its gradient (:func:`parameter_gradient_scales`), is at
+    most ``factor`` times the worst such error the same-dtype reference run makes over the whole
+    network. Per tensor and against the network's worst because a tensor's own reference error
+    can be accidentally tiny (its rounding errors cancel), which would make a per-tensor ratio
+    meaningless; relative to the terms the worst is stable (0.98-1.02x between two float32 paths
+    over eight inputs, tests/test_nn.py).
+
+    Args:
+        names: one name per parameter (the messages).
+        grads, grads_same_dtype, grads64: the gradients under test, of the reference in the same
+            dtype, of the float64 reference; sequences of tensors in ``names`` order.
+        scales: Σ|terms| per parameter (from the float64 run).
+
+    Returns:
+        The reference's worst relative error (the bound is ``factor`` times it).
+    """
+    norms = [float(t.double().norm()) for t in scales]
+    for name, n in zip(names, norms):
+        if not n > 0:
+            raise AssertionError(f"gradient of {name}: no terms (scale {n})")
+    ref_worst = max(float((r.double() - r64.double()).norm()) / n for r, r64, n in zip(grads_same_dtype, grads64, norms))
+    for name, a, r64, n in zip(names, grads, grads64, norms):
+        err = float((a.double() - r64.double()).norm()) / n
+        if not err <= factor * ref_worst:
+            raise AssertionError(f"gradient of {name}: {err:.2e} of its terms > {factor:g} x {ref_worst:.2e} "
+                                 f"(the reference's worst in the same dtype)")
+    return ref_worst

@@ -16,7 +16,7 @@ import fastsweep as fs
 import fastsweep.nn.network as network_module
 import fastsweep.nn.resample as resample_module
 from conftest import tolerance_check
-from fastsweep.testing import parameter_gradient_scales
+from fastsweep.testing import gradients_check, parameter_gradient_scales
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model, save_checkpoint
 from fastsweep.models import convert_omnimvs, omnimvs_config
@@ -601,14 +601,10 @@ def test_fused_and_reference_agree(frame):
     for name, a, r64 in zip(OmniMVSOutput._fields, out_f64, out_64):
         torch.testing.assert_close(a, r64, rtol=1e-10, atol=1e-12, msg=f"float64 {name}")
     names = [n for n, _ in fused.named_parameters()]
-    scales = [float(t.norm()) for t in terms]
-    assert min(scales) > 0, "every parameter's gradient has terms"
-    ref_worst = max(float((r.double() - r64).norm()) / s for r, r64, s in zip(g_r, g_64, scales))
+    for name, a64, r64, t in zip(names, g_f64, g_64, terms):
+        assert (a64 - r64).norm() <= 1e-10 * t.norm(), f"float64 gradient of {name}"
+    ref_worst = gradients_check(names, g_f, g_r, g_64, terms)
     assert 0 < ref_worst < 1e-4  # float32 rounding, not a broken reference
-    for name, a, a64, r64, s in zip(names, g_f, g_f64, g_64, scales):
-        assert (a64 - r64).norm() <= 1e-10 * s, f"float64 gradient of {name}"
-        err = float((a.double() - r64).norm()) / s
-        assert err <= 2 * ref_worst, f"float32 gradient of {name}: {err:.2e} of its terms > 2 x {ref_worst:.2e}"
     assert not torch.equal(out_f.index, out_64.index.float())  # the float64 run is really another one
 
 
@@ -769,15 +765,20 @@ def test_compile_fullgraph(frame):
     net = make_net(rig)
     eager = make_net(rig, seed=4)
     eager.load_state_dict(net.state_dict())
+    eager64 = make_net(rig, seed=5).double()
+    eager64.load_state_dict(net.state_dict())
     compiled = torch.compile(net, fullgraph=True, backend="aot_eager")
     out_c = compiled(images, masks)
     g_c = torch.autograd.grad(paper_loss(out_c, gt), list(net.parameters()))
     out_e = eager(images, masks)
     g_e = torch.autograd.grad(paper_loss(out_e, gt), list(eager.parameters()))
-    for name, a, b in zip(OmniMVSOutput._fields, out_c, out_e):
-        assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), name
-    for a, b in zip(g_c, g_e):
-        assert torch.allclose(a, b, rtol=1e-4, atol=1e-6)
+    outputs = []
+    g_64, terms = parameter_gradient_scales(eager64, lambda m: paper_loss(outputs.append(m(images.double(), masks))
+                                                                          or outputs[-1], gt))
+    # the compiled graph may order sums otherwise: held to the tolerance rule against float64
+    for name, a, b, b64 in zip(OmniMVSOutput._fields, out_c, out_e, outputs[0]):
+        tolerance_check(name, a, b, b64, **({"dims": 1} if name == "normals" else {}))
+    gradients_check([n for n, _ in net.named_parameters()], g_c, g_e, g_64, terms)
 
 
 def test_autocast_bfloat16(frame):

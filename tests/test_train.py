@@ -2,6 +2,7 @@
 checkpoints rebuild the network, the CLI, and two-process DDP (gloo) equals one process on the
 combined batch."""
 
+import copy
 import json
 import math
 import os
@@ -18,6 +19,7 @@ import fastsweep.data as fsdata
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model
 from fastsweep.commands.train import main
+from fastsweep.testing import gradients_check, parameter_gradient_scales
 from fastsweep.train import Dist, SyntheticSource, TrainConfig, build_network, compute_loss, train
 
 # a network of a few thousand weights on 38×40 images: a step takes ~0.05 s on one core
@@ -227,8 +229,14 @@ def test_ddp_two_processes_equal_one_process_on_the_combined_batch(tmp_path):
         torch.testing.assert_close(ddp["parts"][k], parts[k], rtol=1e-5, atol=1e-6)
     grads = dict(net.named_parameters())
     assert ddp["grads"].keys() == grads.keys()
-    for n, g in ddp["grads"].items():
-        torch.testing.assert_close(g, grads[n].grad, rtol=1e-4, atol=1e-6, msg=n)
+    # two ranks' sums all-reduced add in another order than one process's sum: both float32 runs
+    # are judged against the float64 one, relative to each gradient's terms (the tolerance rule)
+    net64 = copy.deepcopy(net).double()
+    batch64 = {k: (v.double() if isinstance(v, torch.Tensor) and v.is_floating_point() else v) for k, v in batch.items()}
+    g64, terms = parameter_gradient_scales(
+        net64, lambda m: compute_loss(m(batch64["images"], batch64["masks"], normals=True), batch64, cfg)[0])
+    names = [n for n, _ in net.named_parameters()]
+    gradients_check(names, [ddp["grads"][n] for n in names], [grads[n].grad for n in names], g64, terms)
     assert sum(float(g.abs().sum()) for g in ddp["grads"].values()) > 0
     # without the global-count weighting the means would differ: the test can tell
     per_rank = [compute_loss(net(batch["images"][i:i + 1], batch["masks"][i:i + 1], normals=True),
