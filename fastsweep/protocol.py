@@ -41,7 +41,10 @@ infinite holes, so only the index rules apply (:meth:`Protocol.index_rule`), and
 protocols count the same pixels there; the default, ``omnimvs``, pools them.
 
 Beyond OmniMVS, which needs the GT at the output's width and angular step: any other GT grid is
-resampled by latitude, nearest (:meth:`Protocol.fit`), under both protocols.
+resampled by latitude, nearest (:meth:`Protocol.fit`), under both protocols. The fit is made once,
+from the map as read (whose latitude span follows from its shape, as the public files are made):
+:meth:`Protocol.ground_truth` fits and measures a map as read, :meth:`Protocol.inverse_depth_rule`
+measures one already on the output grid, and ``OmniMVSDataset`` samples carry the map as read.
 """
 
 from __future__ import annotations
@@ -146,7 +149,11 @@ class Protocol:
         step, OmniMVS's) or resampled by latitude, nearest (inverse depth must not blend across
         edges). The GT's latitude range follows from its shape (same angular step both ways:
         ±45° at 160×640, ±90° at 320×640); output row y looks at latitude
-        ``(y − (H−1)/2)/((H−1)/2)·φ_max`` (SPEC §1). ``where`` names the map in errors."""
+        ``(y − (H−1)/2)/((H−1)/2)·φ_max`` (SPEC §1). ``where`` names the map in errors.
+
+        For maps as read only, and once: a map already on an output grid whose rows are finer
+        than its columns (2:1 at ±45°) would be taken for one covering ±90°
+        (:meth:`inverse_depth_rule` measures those)."""
         inv = np.asarray(inverse_depth)
         if inv.ndim != 2:
             raise ValueError(f"{where}: expected a 2-D map, got shape {inv.shape}")
@@ -200,10 +207,18 @@ class Protocol:
 
     def ground_truth(self, inverse_depth, size, num_indices: int, min_depth: float, phi_max_deg: float = 45.0,
                      where: str = "ground truth"):
-        """GT inverse depth ``(g_h, g_w)`` (1/m, as read) -> ``(gt_index, valid)``, both ``(H, W)``
-        on the output grid: float64 index, bool valid (index in range, finite, not an infinite
-        hole). The prediction's rule (finite) is :func:`fastsweep.metrics.index_errors`'."""
-        q = self.fit(np.asarray(inverse_depth, dtype=np.float64), size, phi_max_deg, where)
+        """GT inverse depth ``(g_h, g_w)`` (1/m, as read from its file) -> ``(gt_index, valid)``,
+        both ``(H, W)`` on the output grid: :meth:`fit`, then :meth:`inverse_depth_rule`. The
+        prediction's rule (finite) is :func:`fastsweep.metrics.index_errors`'."""
+        return self.inverse_depth_rule(self.fit(np.asarray(inverse_depth, dtype=np.float64), size, phi_max_deg,
+                                                where), num_indices, min_depth)
+
+    def inverse_depth_rule(self, inverse_depth, num_indices: int, min_depth: float):
+        """GT inverse depth already on the output grid ``(H, W)`` (1/m; what :meth:`fit`
+        returns) -> ``(gt_index, valid)`` ``(H, W)``: float64 index, bool valid (index in range,
+        finite, not an infinite hole). No fitting: a map on the output grid is not a map as read
+        (:meth:`fit` would take its latitude span from its shape)."""
+        q = np.asarray(inverse_depth, dtype=np.float64)
         index = self.gt_index(q, num_indices, min_depth)
         valid = torch.isfinite(index) & (index >= 0) & (index <= self.upper_index(num_indices))
         return index, valid & ~torch.from_numpy(self.infinite_holes(q))

@@ -163,11 +163,15 @@ def _counted_list(t):
     return [len(vals)] + vals
 
 
-def write_omnimvs_folder(root, rig, seeds, gt_size, num_indices, gt_phi_deg=45.0, gt_frames=None,
+def write_omnimvs_folder(root, rig, seeds, gt_size, num_indices, gt_phi_deg=None, gt_frames=None,
                          split_lists=None, img_digits=4):
     """A tiny dataset in the public format, written by hand (not by fastsweep): PNG images in
     cam1..camK, config.yaml, two-page GT TIFFs (8-bit thumbnail first, float32 inverse depth
-    second, deflate) in omnidepth_gt_<W>/<frame:05d>.tiff, split lists."""
+    second, deflate) in omnidepth_gt_<W>/<frame:05d>.tiff, split lists. The GT rows are at
+    the columns' angular step, as the public files' (160x640 covers ±45°, 320x640 ±90°):
+    ``gt_phi_deg`` defaults to 180·H/W."""
+    if gt_phi_deg is None:
+        gt_phi_deg = 180.0 * gt_size[0] / gt_size[1]
     root.mkdir(parents=True, exist_ok=True)
     cams = []
     for k, (cam, pose) in enumerate(zip(rig.cameras, rig.poses.tolist())):
@@ -274,6 +278,65 @@ def test_dataset_gt_resampled_rows(tmp_path):
     assert rows.tolist() == list(range(80, 240))
 
 
+@pytest.fixture(scope="module")
+def public_gt(tmp_path_factory):
+    """A folder whose GT is in the public format's shape: 64x256, ±45° (rows at the columns'
+    angular step, as Sunny's 160x640)."""
+    rig = synthetic.default_rig(0.06, min_depth=1.0)
+    root = tmp_path_factory.mktemp("public") / "sunny"
+    written = write_omnimvs_folder(root, rig, seeds=[3], gt_size=(64, 256), num_indices=32)
+    return root, written[("inv", 1)]
+
+
+@pytest.mark.parametrize("size", [(32, 128), (32, 64), (32, 256)], ids=["4to1", "2to1", "8to1"])
+def test_an_exact_prediction_scores_zero_at_every_output_size(public_gt, size):
+    """Issue 24 item 1: the GT is fitted to the output grid once. At 4:1, 2:1 and 8:1 output
+    sizes (all of which the network takes), a prediction equal to the GT index at each output
+    pixel's own latitude and longitude scores 0 through the dataset and the evaluation loop, and
+    the training mask and gt_index are what the evaluation measures with."""
+    from fastsweep import evaluate as ev
+
+    root, inv = public_gt
+    (H, W), D, md = size, 32, 1.0
+    gh, gw = inv.shape
+    # the exact GT of each output pixel, from the geometry alone: the GT row nearest to the
+    # output row's latitude (SPEC §1: rows span ±φ_max end to end, the GT's ±180·g_h/g_w°), and
+    # the GT column at the same longitude ((x − W/2)/(W/2)·π + π/2 on both grids; W divides g_w)
+    lat_gt = (np.arange(gh) - (gh - 1) / 2) / ((gh - 1) / 2) * (180.0 * gh / gw)
+    lat_out = (np.arange(H) - (H - 1) / 2) / ((H - 1) / 2) * 45.0
+    rows = np.abs(lat_out[:, None] - lat_gt[None, :]).argmin(1)
+    q = inv[rows][:, np.arange(W) * (gw // W)].astype(np.float64)
+    eps = np.finfo(np.float64).eps  # the paper's protocol: index 0 at q = ε (OmniMVS's max depth 1/ε)
+    exact = (q - eps) * (D - 1) / (1.0 / md - eps)
+    counts = (exact >= 0) & (exact <= D)
+    assert not counts.all() and counts.mean() > 0.9  # the sky corner is out, the rest counts
+
+    ds = fs.data.OmniMVSDataset(root, size=size, num_indices=D)
+    s = ds[0]
+    assert s["gt_index"].shape == s["valid"].shape == (H, W) and s["gt_normals"].shape == (3, H, W)
+    # the training mask is the evaluation's, and both are the exact rule
+    batch = fs.data.collate([s])
+    gt, valid = ev.frame_ground_truth(batch, size, D, "omnimvs", md)
+    assert torch.equal(s["valid"], valid[0]) and torch.equal(s["valid"], torch.from_numpy(counts))
+    # gt_index (on the network's hypotheses, q_0 = 0) is the exact index up to its float32
+    # rounding and the protocol's ε offset of index 0
+    target = s["gt_index"].double().numpy()
+    allow = 2.0 ** -24 * np.abs(exact) + np.abs(q * (D - 1) * md - exact)
+    assert np.all(np.abs(target - exact) <= allow)
+    # an exact prediction (a float32 map: half a float32 unit of the index range at most) scores
+    # 0, and so does the training target
+    one = torch.ones(1, H, W)
+    for pred in (torch.from_numpy(exact).float()[None], s["gt_index"][None]):
+        r = ev.evaluate(lambda b: ev.Prediction(pred, one, one, one), ds.batches(1), D, min_depth=md,
+                        plane_fit=False)
+        m = r["measures"]
+        assert m["valid_pixels"] == int(counts.sum())
+        assert (m["over1"], m["over3"], m["over5"]) == (0.0, 0.0, 0.0)
+        bound = 100.0 / D * float(allow[counts].max() + 2.0 ** -24 * D)
+        assert 0 <= m["mae"] <= bound and 0 <= m["rms"] <= bound, (m["mae"], m["rms"], bound)
+    assert torch.equal(s["gt_inverse_depth"], torch.from_numpy(inv))  # as read: the evaluation fits it
+
+
 def test_dataset_taller_gt_is_centre_cropped_and_frames_by_number(tmp_path):
     """A GT map taller than the output, of its width and angular step: centre-cropped before
     anything else under the paper's protocol (OmniMVS ``loadGTInvdepthIndex``: rows from
@@ -288,7 +351,7 @@ def test_dataset_taller_gt_is_centre_cropped_and_frames_by_number(tmp_path):
     ds = fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, split=[2])
     assert ds.frames == [2]
     s = ds[0]
-    assert torch.equal(s["gt_inverse_depth"], torch.from_numpy(inv[2:10]))
+    assert torch.equal(s["gt_inverse_depth"], torch.from_numpy(inv))  # as read; the crop is in gt_index
     q = inv[2:10].astype(np.float64)
     torch.testing.assert_close(s["gt_index"].double(), torch.from_numpy(q * 7), rtol=1e-6, atol=1e-6)
     # the written sky corner sits in the cropped-away row 0: every output pixel counts
@@ -296,7 +359,8 @@ def test_dataset_taller_gt_is_centre_cropped_and_frames_by_number(tmp_path):
     lat = fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, protocol="fastsweep")[1]
     rows = np.rint((np.arange(8) - 3.5) / 3.5 * 45.0 / (180.0 * 13 / 32) * 6 + 6).astype(int)
     assert rows.tolist() != list(range(2, 10))  # the two rules pick other rows here
-    assert torch.equal(lat["gt_inverse_depth"], torch.from_numpy(inv[rows]))
+    torch.testing.assert_close(lat["gt_index"].double(), torch.from_numpy(inv[rows].astype(np.float64) * 7),
+                               rtol=1e-6, atol=1e-6)
     assert fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, max_frames=1).frames == [1]
     with pytest.raises(ValueError, match="split"):
         fs.data.OmniMVSDataset(tmp_path / "tall", size=(8, 32), num_indices=8, split=[object()])
@@ -343,6 +407,10 @@ def test_dataset_clear_errors(tiny_dataset, tmp_path):
     cv2.imwrite(str(bad), np.zeros((4, 8, 3), np.uint8))
     with pytest.raises(ValueError, match="no single-channel float page"):
         fs.data.read_inverse_depth(str(bad))
+    # GT maps as read keep their files' shapes: two shapes in one batch are refused by name
+    s = fs.data.OmniMVSDataset(root, size=(12, 48), num_indices=32)[0]
+    with pytest.raises(ValueError, match=r"'gt_inverse_depth' has shapes \[\(6, 48\), \(12, 48\)\]"):
+        fs.data.collate([s, dict(s, gt_inverse_depth=s["gt_inverse_depth"][:6])])
 
 
 def test_official_splits_and_enclosed_sky_holes(tmp_path):

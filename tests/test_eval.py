@@ -445,15 +445,16 @@ def test_paper_tables_are_the_papers():
 
 @pytest.fixture(scope="module")
 def paper_sets(tmp_path_factory):
-    """Folders named as two of the paper's datasets (3 frames each; omnihouse's GT ±90°, taller
-    than the output, and frame 3 without GT) and a C=4 checkpoint trained "with L_conf"."""
+    """Folders named as two of the paper's datasets in the public format (3 frames each; sunny's
+    GT ±45° as Sunny's 160x640, omnihouse's ±90° as OmniHouse's 320x640, frame 3 without GT) and
+    a C=4 checkpoint trained "with L_conf"."""
     from test_data import write_omnimvs_folder
 
     folder = tmp_path_factory.mktemp("paper")
     rig = synthetic.default_rig(0.1, min_depth=1.0)
-    write_omnimvs_folder(folder / "sunny", rig, seeds=[21, 22, 23], gt_size=(32, 64), num_indices=32)
-    write_omnimvs_folder(folder / "omnihouse", rig, seeds=[24, 25, 26], gt_size=(64, 64), num_indices=32,
-                         gt_phi_deg=90.0, gt_frames=[1, 2])
+    write_omnimvs_folder(folder / "sunny", rig, seeds=[21, 22, 23], gt_size=(16, 64), num_indices=32)
+    write_omnimvs_folder(folder / "omnihouse", rig, seeds=[24, 25, 26], gt_size=(32, 64), num_indices=32,
+                         gt_frames=[1, 2])
     torch.manual_seed(1)
     net = OmniMVSNet(synthetic.default_rig(0.05), base_channels=4, normals=False, num_indices=32, size=(32, 64))
     ckpt = str(save_checkpoint(folder / "c4.pt", net, step=5, extra={"train_config": {"loss": "conf"}}))
@@ -493,12 +494,14 @@ def test_eval_cli_several_datasets_paper_frames_and_compare(paper_sets, tmp_path
     assert o["measures"]["rms"] == pytest.approx(math.sqrt((per["sunny"]["mse"] + per["omnihouse"]["mse"]) / 2))
     assert report["paper"]["config"] == {"C": 4, "loss": "conf", "fine_tuned": False}
     assert report["paper"]["table_ii"]["row"] == "C4 L_conf"
-    # omnihouse's ±90° GT (64 rows) is centre-cropped to the output's 32 rows (16..47): the
-    # command counts the pixels the protocol counts on that crop
-    from fastsweep.data import read_inverse_depth
+    # omnihouse's ±90° GT is fitted once to the output's ±45° rows: the command counts the
+    # pixels the protocol counts on the file as read, which are the training mask's
+    from fastsweep.data import OmniMVSDataset, read_inverse_depth
 
     inv = read_inverse_depth(str(folder / "omnihouse" / "omnidepth_gt_64" / "00001.tiff"))
-    _, valid = ev.PROTOCOLS["omnimvs"].ground_truth(inv[16:48], (32, 64), 32, 1.0)
+    _, valid = ev.PROTOCOLS["omnimvs"].ground_truth(inv, (32, 64), 32, 1.0)
+    train_mask = OmniMVSDataset(folder / "omnihouse", size=(32, 64), num_indices=32, split=[1])[0]["valid"]
+    assert torch.equal(valid, train_mask)
     assert report["datasets"]["omnihouse"]["results"]["network C=4"]["frames"][0]["valid_pixels"] == int(valid.sum())
 
 

@@ -19,11 +19,15 @@ OmniThings/OmniHouse ±90° (320×640, centre-cropped to 160×640 for ±45°, as
 does). A ``.png`` GT (uint16, ``q = value·q_max/65500``, the official quantised form) is read too.
 
 Which GT pixels count is the evaluation protocol's (:mod:`fastsweep.protocol`), not the
-loader's: a sample carries the inverse depth it read, fitted to the output grid by the
-protocol (``gt_inverse_depth``), and :func:`fastsweep.evaluate.evaluate` decides from it. The
-sample's ``valid`` is the dataset's protocol's rule (``protocol=``, default ``"omnimvs"``: GT
-index in ``[0, D]``, sky and infinite holes out) — the mask the training loss uses, as the
-official code trains with the mask it evaluates with.
+loader's: a sample carries the inverse depth as read (``gt_inverse_depth``, the file's grid),
+and :func:`fastsweep.evaluate.evaluate` fits it to the output grid and decides from it. A GT
+map's latitude span follows from its shape, as the public files are made (equal steps: 160×640
+covers ±45°, 320×640 ±90°), so it fits any output size the network takes (32×64, 32×128,
+32×256, ...). The sample's ``gt_index``, ``valid`` and ``gt_normals`` are on the output grid,
+from one fit of that map by the dataset's protocol (``protocol=``, default ``"omnimvs"``: GT
+index in ``[0, D]``, sky and infinite holes out) — ``valid`` is the mask the training loss
+uses, equal to the one :func:`~fastsweep.evaluate.evaluate` measures with under the same
+protocol, as the official code trains with the mask it evaluates with.
 
 Split lists: the public archives ship none; the official code hard-codes the frames
 (``utils/dbhelper.py``): Sunny/Cloudy/Sunset train 1–700, test 701–1000; OmniThings train
@@ -106,6 +110,10 @@ def collate(samples: Sequence[dict]) -> dict:
             out[key] = None
         elif any(v is None for v in vals):
             raise ValueError(f"samples: {key!r} is missing in some samples and present in others")
+        elif len({tuple(v.shape) for v in vals}) > 1:
+            # GT maps as read keep their files' shapes: one batch needs one shape
+            raise ValueError(f"samples: {key!r} has shapes {sorted({tuple(v.shape) for v in vals})} in one batch; "
+                             "expected one shape")
         else:
             out[key] = torch.stack(vals)
     out["names"] = [s["name"] for s in samples]
@@ -127,15 +135,16 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         require_gt: raise (naming the folder) when there is no ground truth; otherwise frames
             come without it (``gt_*`` None), as ``predict`` needs.
         phi_max_deg: half-height of the output grid (the paper's ±45°).
-        protocol: the :class:`fastsweep.protocol.Protocol` (or its name) whose rule makes
-            ``valid`` and fits the GT to the output grid.
+        protocol: the :class:`fastsweep.protocol.Protocol` (or its name) that fits the GT to
+            the output grid and whose rule makes ``valid``.
         max_frames: keep only the first this many frames of the selection (their files alone
             are checked).
 
     ``ds[i]``: ``{"images": (K, 3, h, w), "masks": (K, h, w) True = invalid,
-    "gt_inverse_depth": (H, W) float32 1/m as read (fitted to the output grid) | None,
-    "gt_index": (H, W) float32 on the network's hypotheses (q_0 = 0) | None, "valid": (H, W)
-    bool | None, "gt_normals": (3, H, W) | None, "name": str}`` — the batch dict without the
+    "gt_inverse_depth": (g_h, g_w) float32 1/m as read (the file's grid; the evaluation fits
+    it) | None, "gt_index": (H, W) float32 on the network's hypotheses (q_0 = 0) | None,
+    "valid": (H, W) bool | None, "gt_normals": (3, H, W) | None, "name": str}`` (``gt_index``,
+    ``valid``, ``gt_normals``: the GT fitted once to the output grid) — the batch dict without the
     batch axis; :func:`collate` stacks them. Missing files and folders raise
     ``FileNotFoundError`` naming them, when the dataset is built.
     """
@@ -289,17 +298,17 @@ class OmniMVSDataset(torch.utils.data.Dataset):
         inv = read_inverse_depth(path)
         if path.lower().endswith(".png"):
             inv = inv * ((1.0 / self.min_depth) / 65500.0)
-        # the GT on the output grid as the protocol fits it (OmniMVS: a taller map centre-cropped);
-        # which of its pixels count is the protocol's to say (evaluate() asks it again)
+        # the one fit of this frame's GT to the output grid (OmniMVS: a taller map centre-cropped);
+        # the map on the grid is measured as it is: fitting it again would read its span from its
+        # new shape. evaluate() fits the map as read by its own protocol, which may be another.
         q = self.protocol.fit(inv, self.size, self.phi_max_deg, where=path)
-        _, valid = self.protocol.ground_truth(q, self.size, self.num_indices, self.min_depth, self.phi_max_deg,
-                                              where=path)
+        _, valid = self.protocol.inverse_depth_rule(q, self.num_indices, self.min_depth)
         # the index on the network's own hypotheses (q_0 = 0: index 0 is infinity), what the loss
         # regresses and the normals are made from
         index = inverse_depth_to_index(torch.from_numpy(q.astype(np.float64)), self.num_indices, self.min_depth)
         normals = normals_from_index(index[None], self.num_indices, self.min_depth,
                                      phi_max_deg=self.phi_max_deg)[0]
-        return torch.from_numpy(np.ascontiguousarray(q, dtype=np.float32)), index.float(), valid, normals.float()
+        return torch.from_numpy(np.ascontiguousarray(inv, dtype=np.float32)), index.float(), valid, normals.float()
 
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
