@@ -55,11 +55,17 @@ def write_ply(path: str, points: np.ndarray, colours: np.ndarray, binary: bool =
 
 
 def _save_array(folder: str, name: str, arr: np.ndarray, tiff: bool) -> str:
+    """``arr`` ``(H, W)`` or ``(H, W, 3)`` as ``<name>.npy`` or an uncompressed float32
+    ``<name>.tiff``, its channels in ``arr``'s order in either file."""
     import cv2
 
     if tiff:
         path = os.path.join(folder, f"{name}.tiff")
-        if not cv2.imwrite(path, np.ascontiguousarray(arr, np.float32)):
+        # OpenCV takes 3 channels for BGR and stores them as RGB: reversed here, the file holds
+        # arr's own order (normals x, y, z, as normals.npy), which readers that swap nothing see
+        data = np.ascontiguousarray(arr[..., ::-1] if arr.ndim == 3 else arr, np.float32)
+        # libtiff's COMPRESSION_NONE (1): any TIFF reader opens it; float maps barely compress
+        if not cv2.imwrite(path, data, [cv2.IMWRITE_TIFF_COMPRESSION, 1]):
             raise OSError(f"{path}: could not write the TIFF")
     else:
         path = os.path.join(folder, f"{name}.npy")

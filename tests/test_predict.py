@@ -56,6 +56,58 @@ def read_ply(path):
     return arr[:, :3], arr[:, 3:].astype(np.uint8)
 
 
+def read_tiff(path):
+    """A baseline-TIFF reader written here that swaps no channel (OpenCV's imread turns a
+    3-channel file into BGR): the first page's strips, uncompressed, as ``(H, W)`` or
+    ``(H, W, C)`` in the file's own sample order."""
+    import struct
+
+    raw = open(path, "rb").read()
+    end = {b"II": "<", b"MM": ">"}[raw[:2]]
+    assert struct.unpack(end + "H", raw[2:4])[0] == 42
+    ifd = struct.unpack(end + "I", raw[4:8])[0]
+    sizes = {1: 1, 3: 2, 4: 4}  # BYTE, SHORT, LONG
+    codes = {1: "B", 3: "H", 4: "I"}
+    tags = {}
+    for i in range(struct.unpack(end + "H", raw[ifd:ifd + 2])[0]):
+        tag, typ, count = struct.unpack(end + "HHI", raw[ifd + 2 + 12 * i:ifd + 10 + 12 * i])
+        at = ifd + 10 + 12 * i
+        if sizes[typ] * count > 4:
+            at = struct.unpack(end + "I", raw[at:at + 4])[0]
+        tags[tag] = struct.unpack(end + codes[typ] * count, raw[at:at + sizes[typ] * count])
+    width, height, spp = tags[256][0], tags[257][0], tags.get(277, (1,))[0]
+    assert tags.get(259, (1,))[0] == 1, "compressed"
+    assert tags.get(284, (1,))[0] == 1 or spp == 1, "planar"
+    assert set(tags[258]) == {32} and set(tags.get(339, (3,))) == {3}, "not float32"
+    body = b"".join(raw[o:o + n] for o, n in zip(tags[273], tags[279]))
+    arr = np.frombuffer(body, end + "f4").reshape(height, width, spp).astype(np.float32)
+    return arr[..., 0] if spp == 1 else arr
+
+
+def test_tiff_arrays_hold_the_npy_arrays_channels_in_order(tmp_path):
+    """Issue 24 item 2: ``--tiff`` writes the same arrays as the ``.npy`` files, normals as
+    (x, y, z), read by a reader that swaps nothing; inverse depth and confidence alike."""
+    from fastsweep.export import write_frame
+
+    H, W = 6, 10
+    g = torch.Generator().manual_seed(0)
+    n = torch.nn.functional.normalize(torch.randn(3, H, W, generator=g), dim=0)
+    n[:, 0, 0] = float("nan")
+    # x, y, z told apart: x > 0, y < 0, z in between, so a swapped channel cannot pass
+    n[0], n[1], n[2] = n[0].abs() + 0.5, -n[1].abs() - 0.5, n[2].clamp(-0.4, 0.4)
+    pred = {"inverse_depth": torch.rand(H, W, generator=g), "confidence": torch.rand(H, W, generator=g),
+            "normals": n, "normals_source": "head"}
+    pano = torch.rand(3, H, W, generator=g)
+    for tiff in (False, True):
+        write_frame(str(tmp_path / ("tiff" if tiff else "npy")), pred, pano, q_max=1.0, tiff=tiff, ply=False)
+    for name in ("inverse_depth", "confidence", "normals"):
+        want = np.load(tmp_path / "npy" / f"{name}.npy")
+        got = read_tiff(tmp_path / "tiff" / f"{name}.tiff")
+        assert got.shape == want.shape and got.dtype == want.dtype == np.float32, name
+        np.testing.assert_array_equal(got, want, err_msg=name)  # NaN where NaN, every bit else
+    np.testing.assert_array_equal(np.load(tmp_path / "npy" / "normals.npy"), n.permute(1, 2, 0).numpy())
+
+
 def _check_frame(folder, H, W, q_max, min_conf, max_depth, arrays="npy"):
     import cv2
 
@@ -65,8 +117,7 @@ def _check_frame(folder, H, W, q_max, min_conf, max_depth, arrays="npy"):
     if arrays == "npy":
         inv, conf, normals = (np.load(folder / f"{n}.npy") for n in ("inverse_depth", "confidence", "normals"))
     else:
-        inv, conf, normals = (cv2.imread(str(folder / f"{n}.tiff"), cv2.IMREAD_UNCHANGED)
-                              for n in ("inverse_depth", "confidence", "normals"))
+        inv, conf, normals = (read_tiff(folder / f"{n}.tiff") for n in ("inverse_depth", "confidence", "normals"))
     assert inv.shape == (H, W) and conf.shape == (H, W) and normals.shape == (H, W, 3)
     assert inv.dtype == conf.dtype == normals.dtype == np.float32
     assert np.all((inv >= 0) & (inv <= q_max * (1 + 1e-6))) and np.all((conf > 0) & (conf < 1))
@@ -110,14 +161,12 @@ def test_predict_tiff_ascii_plane_fit_and_frame_selection(checkpoints, tmp_path,
     assert "normals.tiff" in f["files"] and "normals.npy" not in f["files"]
     _check_frame(out / "00001", *listing["size"], listing["q_max"], 0.2, 30.0, arrays="tiff")
     # the normals are the plane fit of the inverse depth written beside them, channels x y z
-    import cv2
-
     from fastsweep.geometry import normals_from_index_plane_fit
 
-    q = torch.from_numpy(cv2.imread(str(out / "00001" / "inverse_depth.tiff"), cv2.IMREAD_UNCHANGED))
+    q = torch.from_numpy(read_tiff(out / "00001" / "inverse_depth.tiff"))
     D = listing["num_indices"]
     fit = normals_from_index_plane_fit((q / listing["q_max"] * (D - 1))[None], D, listing["min_depth"])[0]
-    got = torch.from_numpy(cv2.imread(str(out / "00001" / "normals.tiff"), cv2.IMREAD_UNCHANGED))
+    got = torch.from_numpy(read_tiff(out / "00001" / "normals.tiff"))
     assert torch.allclose(got, fit.permute(1, 2, 0), atol=1e-4, equal_nan=True)
     capsys.readouterr()
     assert main(["predict", checkpoints[False], "--data", str(cfg.parent), "--out", str(out), "--frames", "2",
