@@ -534,3 +534,48 @@ def test_eval_cli_selection_errors_are_one_line(paper_sets, checkpoints, tmp_pat
                  "--no-plane-fit"]) == 0
     text = capsys.readouterr().out
     assert "Table II has no row for this configuration" in text and "Table I has no rows" in text
+
+
+def test_package_records_the_overall_of_a_several_dataset_eval(paper_sets, tmp_path, capsys):
+    """Issue 24 item 7: ``models.package --eval`` of a several-dataset ``eval --out`` report
+    records each method's Overall and per-dataset measures (not the whole report), and
+    ``model_info()`` prints them; a file it cannot read is refused in one line naming it,
+    before anything is written."""
+    from fastsweep import models
+
+    folder, ckpt = paper_sets
+    out = tmp_path / "e.json"
+    assert main(["eval", ckpt, "--data", str(folder / "sunny"), "--data", str(folder / "omnihouse"), "--split",
+                 "all", "--frames", "2", "--no-plane-fit", "--device", "cpu", "--quiet", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    shelf = tmp_path / "models"
+    info = models.package(ckpt, "c4", description="two datasets", command="fastsweep train ...",
+                          eval_results=str(out), folder=str(shelf))
+    assert set(info.measures) == {"network C=4", "classical sweep"}
+    for method, rec in info.measures.items():
+        assert rec["measures"] == report["overall"][method]["measures"] and rec["num_frames"] == 4
+        assert set(rec["datasets"]) == {"sunny", "omnihouse"}
+        for name, per in rec["datasets"].items():
+            assert per["measures"] == report["datasets"][name]["results"][method]["measures"]
+            assert per["source"] == report["datasets"][name]["source"] and "frames" not in per
+    assert "sunny: " in info.meta["measured_on"] and "omnihouse: " in info.meta["measured_on"]
+    mae = report["overall"]["network C=4"]["measures"]["mae"]
+    assert f"  network C=4 (Overall of sunny, omnihouse): MAE {mae:.2f}," in repr(info).splitlines()[2]
+    assert repr(models.model_info("c4", folder=str(shelf))) == repr(info)
+
+    # refused in one line naming the file (and the flag on the command line), nothing written
+    capsys.readouterr()
+    (tmp_path / "text.json").write_text("MAE 2.5\n")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    (tmp_path / "other.json").write_text(json.dumps({"overall": {"x": 1}, "datasets": {}}))
+    for name, words in (("text.json", "not JSON"), ("list.json", "got a JSON list"),
+                        ("other.json", "'overall' / 'datasets'"), ("missing.json", "not found")):
+        path = str(tmp_path / name)
+        with pytest.raises((ValueError, FileNotFoundError), match=words):
+            models.package(ckpt, "bad", description="d", command="c", eval_results=path, folder=str(shelf))
+        assert models.main(["package", ckpt, "--name", "bad", "--description", "d", "--command", "c", "--eval", path,
+                            "--folder", str(shelf)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"python -m fastsweep.models: --eval: {path}: ") \
+            and words in err[0], err
+        assert sorted(p.name for p in shelf.iterdir()) == ["c4.json", "c4.pt"]

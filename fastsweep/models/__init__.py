@@ -31,10 +31,12 @@ import datetime
 import hashlib
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 
 __all__ = ["DEFAULT", "ModelInfo", "list_models", "model_info", "weights_path", "load_pretrained",
-           "resolve_checkpoint", "package", "main", "convert_omnimvs", "omnimvs_config"]
+           "resolve_checkpoint", "eval_measures", "read_eval_report", "package", "main", "convert_omnimvs",
+           "omnimvs_config"]
 
 DEFAULT = "omnimvs_c4_synthetic"
 FOLDER = os.path.dirname(os.path.abspath(__file__))
@@ -70,6 +72,9 @@ class ModelInfo:
             keys = [("MAE", "mae"), ("RMS", "rms"), (">1%", "over1"), ("AUC c_hat", "auc_c"),
                     ("normals (head, mean deg)", "head_normal_mean")]
             text = ", ".join(f"{label} {m[k]:.2f}" for label, k in keys if isinstance(m.get(k), (int, float)))
+            per = res.get("datasets") if isinstance(res, dict) else None
+            if isinstance(per, dict) and per:  # several datasets: the headline is their Overall
+                method = f"{method} (Overall of {', '.join(per)})"
             if text:
                 lines.append(f"  {method}: {text}")
         if self.meta.get("measured_on"):
@@ -154,16 +159,82 @@ def resolve_checkpoint(spec: str, folder: str = FOLDER) -> str:
                             f"{', '.join(list_models(folder)) or 'none installed'})")
 
 
+def _headline(result: dict) -> dict:
+    """One method's ``evaluate()`` / ``overall()`` result without its per-frame rows."""
+    return {k: v for k, v in result.items() if k != "frames"}
+
+
+def _is_method_table(table) -> bool:
+    return isinstance(table, dict) and bool(table) and all(
+        isinstance(r, dict) and isinstance(r.get("measures"), dict) for r in table.values())
+
+
+def eval_measures(report: dict, where: str = "eval_results") -> tuple:
+    """``(measures, measured_on)`` of a ``fastsweep eval --out`` report for a model's metadata.
+
+    ``measures`` is ``{method: {"measures": {...}, "num_frames", ...}}`` without per-frame rows:
+    of one source, its results; of several datasets, each method's Overall (the frame-weighted
+    pooling the report holds) with ``"datasets": {name: {"measures", "num_frames", ...,
+    "source"}}`` beside it. A plain ``{method: result}`` dict is taken as it is. ``measured_on``
+    is the report's source(s), or None. Anything else raises ``ValueError`` naming ``where``.
+    """
+    expected = ("expected a `fastsweep eval --out` report: 'results' (one source) or 'overall' and 'datasets' "
+                "(several), each method with its 'measures'")
+    if not isinstance(report, dict):
+        raise ValueError(f"{where}: {expected}, got a JSON {type(report).__name__}")
+    if "results" in report:
+        if not _is_method_table(report["results"]):
+            raise ValueError(f"{where}: 'results': {expected}")
+        return {m: _headline(r) for m, r in report["results"].items()}, report.get("source")
+    if "overall" in report or "datasets" in report:
+        overall, datasets = report.get("overall"), report.get("datasets")
+        if not (_is_method_table(overall) and isinstance(datasets, dict) and datasets
+                and all(isinstance(d, dict) and _is_method_table(d.get("results")) for d in datasets.values())):
+            raise ValueError(f"{where}: 'overall' / 'datasets': {expected}")
+        measures = {}
+        for method, total in overall.items():
+            per = {name: dict(_headline(d["results"][method]), source=d.get("source"))
+                   for name, d in datasets.items() if method in d["results"]}
+            measures[method] = dict(_headline(total), datasets=per)
+        sources = "; ".join(f"{name}: {d['source']}" for name, d in datasets.items() if d.get("source"))
+        return measures, sources or None
+    if _is_method_table(report):
+        return {m: _headline(r) for m, r in report.items()}, None
+    raise ValueError(f"{where}: {expected}")
+
+
+def read_eval_report(path: str) -> dict:
+    """A ``fastsweep eval --out`` JSON file; ``FileNotFoundError`` / ``ValueError`` naming it
+    when it is missing or not JSON."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: eval results not found (a `fastsweep eval --out` JSON file)")
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not JSON (binary data; expected a `fastsweep eval --out` report)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e.msg} at line {e.lineno}; expected a `fastsweep eval --out` "
+                         "report)") from None
+
+
 def package(checkpoint: str, name: str, *, description: str, command: str, eval_results: dict | str | None = None,
             measured_on: str | None = None, rig: str | None = None, folder: str = FOLDER) -> ModelInfo:
     """Install a trained checkpoint as shipped model ``name``: ``<name>.pt`` (the checkpoint
     without optimiser and RNG state) and ``<name>.json`` (metadata: the recipe ``command`` and
-    the training config, ``eval_results`` — a ``fastsweep eval --out`` JSON file or its dict —
-    the sha256). Returns its :class:`ModelInfo`."""
+    the training config, the measures of ``eval_results`` — a ``fastsweep eval --out`` JSON
+    file or its dict, read by :func:`eval_measures` — the sha256). Returns its
+    :class:`ModelInfo`. A report it cannot read is refused, naming it, before anything is
+    written."""
     import torch
 
     from ..checkpoint import load_checkpoint
 
+    measures, source = {}, None
+    if eval_results is not None:
+        where = os.fspath(eval_results) if isinstance(eval_results, (str, os.PathLike)) else "eval_results"
+        report = read_eval_report(where) if isinstance(eval_results, (str, os.PathLike)) else eval_results
+        measures, source = eval_measures(report, where)
     ckpt = load_checkpoint(checkpoint)
     ckpt["optimizer"] = None
     extra = dict(ckpt.get("extra") or {})
@@ -172,13 +243,6 @@ def package(checkpoint: str, name: str, *, description: str, command: str, eval_
     os.makedirs(folder, exist_ok=True)
     weights = os.path.join(folder, f"{name}.pt")
     torch.save(ckpt, weights)
-    if isinstance(eval_results, str):
-        with open(eval_results) as fh:
-            eval_results = json.load(fh)
-    measures = (eval_results or {}).get("results", eval_results or {})
-    # the headline measures per method; the per-frame rows stay in the eval JSON
-    measures = {k: ({kk: vv for kk, vv in v.items() if kk != "frames"} if isinstance(v, dict) else v)
-                for k, v in measures.items()}
     meta = {
         "name": name,
         "description": description,
@@ -190,7 +254,7 @@ def package(checkpoint: str, name: str, *, description: str, command: str, eval_
         "rig": rig or f"{len(ckpt['rig'].get('cameras', []))} cameras (the checkpoint's rig)",
         "recipe": {"command": command, "train_config": extra.get("train_config")},
         "measures": measures,
-        "measured_on": measured_on or (eval_results or {}).get("source"),
+        "measured_on": measured_on or source,
         "versions": ckpt.get("versions"),
         "created": datetime.date.today().isoformat(),
     }
@@ -326,6 +390,15 @@ def main(argv=None) -> int:
     p.add_argument("--rig", default=None, help="a line saying what the rig is")
     p.add_argument("--folder", default=FOLDER)
     args = ap.parse_args(argv)
+    try:
+        return _run(args)
+    except (FileNotFoundError, ValueError) as e:
+        # bad input (a missing file, a report or checkpoint it cannot read): one line, no traceback
+        print(f"{ap.prog}: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
     if args.cmd == "list":
         for n in list_models():
             info = model_info(n)
@@ -333,6 +406,11 @@ def main(argv=None) -> int:
     elif args.cmd == "info":
         print(json.dumps(model_info(args.name).meta, indent=1))
     else:
+        if args.eval is not None:  # the flag named, before the checkpoint is read or anything written
+            try:
+                eval_measures(read_eval_report(args.eval), args.eval)
+            except (FileNotFoundError, ValueError) as e:
+                raise ValueError(f"--eval: {e}") from None
         info = package(args.checkpoint, args.name, description=args.description, command=args.command,
                        eval_results=args.eval, measured_on=args.measured_on, rig=args.rig, folder=args.folder)
         print(f"installed {info.path} ({info.meta['bytes']} bytes, sha256 {info.sha256[:12]}...)")
