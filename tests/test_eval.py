@@ -155,6 +155,35 @@ def test_eval_cli_on_synthetic_frames(checkpoints, tmp_path, capsys):
     assert names == [f["name"] for f in report["results"][net_name[0]]["frames"]] and len(names) == 2
 
 
+def test_eval_cli_shows_each_phase_with_a_time_estimate(checkpoints, capsys, monkeypatch):
+    """Issue 25 item 5: ``eval --synthetic N`` shows a bar with rate and time left for each
+    phase — rendering the scenes (once, for both methods), the network, the classical sweep —
+    and nothing with ``--quiet``."""
+    import re
+
+    rendered = []
+    real = fsdata.synthetic_batch
+
+    def counting(rig, seeds, *a, **k):
+        rendered.extend(seeds)
+        return real(rig, seeds, *a, **k)
+
+    monkeypatch.setattr(fsdata, "synthetic_batch", counting)
+    argv = ["eval", checkpoints[True], "--synthetic", "3", "--batch-size", "2", "--device", "cpu", "--no-plane-fit"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert rendered == fsdata.validation_seeds(3)  # each scene rendered once
+    at = []
+    for phase in ("rendering 3 held-out scenes", "network C=2 +normals", "classical sweep"):
+        # tqdm's last state of the bar: n/N [elapsed<left, rate]
+        m = re.search(re.escape(phase) + r": 100%\|[^|]*\| 3/3 \[\d+:\d\d<\d+:\d\d, ", err)
+        assert m, (phase, err)
+        at.append(m.start())
+    assert at == sorted(at)  # in the order they run
+    assert main(argv + ["--quiet"]) == 0
+    assert capsys.readouterr().err == ""
+
+
 def test_eval_cli_on_an_omnimvs_fixture(checkpoints, tmp_path, capsys):
     from test_data import write_omnimvs_folder
 

@@ -154,29 +154,33 @@ def _data_source(args, net, root, protocol):
 
 
 def _synthetic_source(args, net, dev):
+    """The held-out scenes, rendered once (a phase with its own bar) for every method."""
     from .. import data
 
     n = args.synthetic if args.synthetic is not None else 8
     if args.frames is not None:
         n = min(n, args.frames)
     seeds = data.validation_seeds(n)
-
-    def batches():
-        for s in range(0, n, args.batch_size):
-            yield data.synthetic_batch(net.rig, seeds[s:s + args.batch_size], net.size, net.num_indices,
-                                       device=dev, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg)
-
-    return {"net": net, "rig": net.rig, "batches": batches, "n": n, "min_depth": net.min_depth,
+    rendered, done = [], _progress(f"rendering {n} held-out scenes", n, args.quiet, unit="scene")
+    for s in range(0, n, args.batch_size):
+        rendered.append(data.synthetic_batch(net.rig, seeds[s:s + args.batch_size], net.size, net.num_indices,
+                                             device=dev, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg))
+        done(min(s + args.batch_size, n))
+    return {"net": net, "rig": net.rig, "batches": lambda: iter(rendered), "n": n, "min_depth": net.min_depth,
             "source": f"{n} held-out synthetic scenes (fastsweep.data.validation_seeds)"}
 
 
-def _progress(what: str, n: int, quiet: bool):
+def _progress(what: str, n: int, quiet: bool, unit: str = "frame"):
+    """``done -> None`` moving a bar on stderr (rate and time left, tqdm) over ``n`` items,
+    closed at ``n``; silent with ``--quiet``. The bar starts when this is called."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=n, desc=what, unit=unit, dynamic_ncols=True, disable=quiet, file=sys.stderr)
+
     def step(done):
-        if not quiet:
-            sys.stderr.write(f"\r{what}: {done}/{n} frames")
-            sys.stderr.flush()
-            if done >= n:
-                sys.stderr.write("\n")
+        bar.update(done - bar.n)
+        if done >= n:
+            bar.close()
     return step
 
 
