@@ -24,7 +24,9 @@ import torch
 
 from .cameras import Rig
 
-__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "load_model", "check_architecture", "unwrap", "plain"]
+__all__ = ["FORMAT", "save_checkpoint", "read_torch_file", "as_checkpoint", "load_checkpoint", "load_model",
+           "model_from_checkpoint", "check_architecture", "learnt_keys", "load_learnt", "nonfinite_learnt", "unwrap",
+           "plain"]
 
 FORMAT = "fastsweep-checkpoint/1"
 
@@ -115,8 +117,10 @@ def save_checkpoint(path, net: torch.nn.Module, optimizer: torch.optim.Optimizer
     return path
 
 
-def load_checkpoint(path, map_location="cpu") -> dict:
-    """The checkpoint dict of :func:`save_checkpoint` (loaded with ``weights_only=True``)."""
+def read_torch_file(path, map_location="cpu"):
+    """What ``torch.load(path, weights_only=True)`` reads (plain containers and tensors only: no
+    code runs), tensors on ``map_location``; ``FileNotFoundError`` / ``ValueError`` naming ``path`` when it is
+    missing or not such a file."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: checkpoint not found")
@@ -126,20 +130,31 @@ def load_checkpoint(path, map_location="cpu") -> dict:
     try:
         with warnings.catch_warnings():  # torch's warning about a foreign pickle protocol
             warnings.simplefilter("ignore")
-            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+            return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError:
         raise ValueError(f"{path}: not a fastsweep checkpoint (a pickle of objects other than tensors and plain "
                          "containers)") from None
     except Exception:  # noqa: BLE001 - truncated, text, anything torch.load cannot read: one answer
         raise ValueError(f"{path}: not a fastsweep checkpoint (truncated, or not a file written by torch.save)") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
+
+
+def as_checkpoint(obj, path="checkpoint") -> dict:
+    """``obj`` (what :func:`read_torch_file` read from ``path``) checked as a checkpoint of
+    :func:`save_checkpoint`: its format, its entries, its network layout; ``ValueError`` naming
+    ``path`` otherwise."""
+    if not isinstance(obj, dict) or obj.get("format") != FORMAT:
+        got = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
         raise ValueError(f"{path}: not a fastsweep checkpoint (format {got!r}, expected {FORMAT!r})")
     for key in ("model", "rig", "state_dict", "step"):
-        if key not in ckpt:
+        if key not in obj:
             raise ValueError(f"{path}: checkpoint has no {key!r} entry")
-    check_architecture(ckpt, path)
-    return ckpt
+    check_architecture(obj, path)
+    return obj
+
+
+def load_checkpoint(path, map_location="cpu") -> dict:
+    """The checkpoint dict of :func:`save_checkpoint` (loaded with ``weights_only=True``)."""
+    return as_checkpoint(read_torch_file(path, map_location), os.fspath(path))
 
 
 def check_architecture(ckpt: dict, path="checkpoint") -> None:
@@ -158,19 +173,84 @@ def check_architecture(ckpt: dict, path="checkpoint") -> None:
                          "fastsweep that wrote it")
 
 
-def load_model(path, map_location="cpu", ops: str | None = None):
-    """Rebuild the network of a checkpoint: ``(net, ckpt)``, ``net`` in eval mode on
-    ``map_location`` (a device) with the saved weights. ``ops`` overrides the saved op choice
-    (e.g. ``"reference"`` to run a CUDA-trained model through the pure-PyTorch ops)."""
+def model_from_checkpoint(ckpt: dict, map_location="cpu", ops: str | None = None, path="checkpoint"):
+    """The ``OmniMVSNet`` of a checkpoint dict, in eval mode on ``map_location`` (a device) with
+    its weights; ``ops`` overrides the saved op choice. Weights that do not fit the network its
+    config builds are refused in one line naming ``path``."""
     from .nn import OmniMVSNet
 
-    ckpt = load_checkpoint(path, map_location="cpu")
     config = dict(ckpt["model"])
     if ops is not None:
         config["ops"] = ops
     net = OmniMVSNet(Rig.from_dict(ckpt["rig"]), **config)
-    net.load_state_dict(ckpt["state_dict"])
+    load_learnt(net, ckpt["state_dict"], path, strict=True)
     if isinstance(map_location, (str, torch.device)):
         net = net.to(map_location)
     net.eval()
-    return net, ckpt
+    return net
+
+
+def load_model(path, map_location="cpu", ops: str | None = None):
+    """Rebuild the network of a checkpoint: ``(net, ckpt)``, ``net`` in eval mode on
+    ``map_location`` (a device) with the saved weights. ``ops`` overrides the saved op choice
+    (e.g. ``"reference"`` to run a CUDA-trained model through the pure-PyTorch ops)."""
+    ckpt = load_checkpoint(path)
+    return model_from_checkpoint(ckpt, map_location, ops, os.fspath(path)), ckpt
+
+
+# ---- what a network has learnt ------------------------------------------------------------------
+
+
+def learnt_keys(net: torch.nn.Module) -> set:
+    """The state-dict names of what ``net`` learnt: its parameters and its BatchNorm statistics.
+    The rest of its state (the sweep's cameras and inverse depths) is derived from the rig and
+    the hypotheses, and is rebuilt, never copied, when weights move to another rig."""
+    net = unwrap(net)
+    keys = {n for n, _ in net.named_parameters()}
+    for mn, m in net.named_modules():
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            keys |= {f"{mn}.{bn}" if mn else bn for bn, _ in m.named_buffers(recurse=False)}
+    return keys
+
+
+def load_learnt(net: torch.nn.Module, state: dict, what="weights", strict: bool = False,
+                fresh_ok: tuple = ()) -> list:
+    """Copy what ``net`` learns (:func:`learnt_keys`) from ``state`` into ``net`` (in place).
+
+    ``strict``: ``state`` must hold ``net``'s whole state dict, no more (a checkpoint of this
+    very network). Otherwise only the learnt tensors are copied, tensors ``net`` does not have
+    are ignored, and a learnt tensor ``state`` lacks is refused unless its name starts with one
+    of ``fresh_ok`` (it then keeps its initial value). Returns the names left at their initial
+    value. A tensor of another shape, or a missing one, is refused in one line naming ``what``.
+    """
+    net = unwrap(net)
+    own = net.state_dict()
+    want = set(own) if strict else learnt_keys(net)
+    missing = sorted(k for k in want - set(state) if not k.startswith(tuple(fresh_ok)))
+    extra = sorted(set(state) - set(own)) if strict else []
+    if missing or extra:
+        def few(keys):
+            return f"{keys[:3]}" + (f" and {len(keys) - 3} more" if len(keys) > 3 else "")
+
+        why = ([f"no {few(missing)}"] if missing else []) + ([f"unknown {few(extra)}"] if extra else [])
+        raise ValueError(f"{what}: its weights do not fit the network ({'; '.join(why)})")
+    for k in sorted(want & set(state)):
+        if tuple(state[k].shape) != tuple(own[k].shape):
+            raise ValueError(f"{what}: its weights do not fit the network ({k}: shape {tuple(state[k].shape)}, "
+                             f"the network's {tuple(own[k].shape)})")
+    net.load_state_dict({k: v for k, v in state.items() if k in want}, strict=strict)
+    return sorted(want - set(state))
+
+
+def nonfinite_learnt(net: torch.nn.Module):
+    """The name of the first learnt tensor of ``net`` that holds a NaN or an infinity, else None.
+    One device sync, whatever the number of tensors (the per-tensor answers are stacked)."""
+    net = unwrap(net)
+    keys = learnt_keys(net)
+    tensors = [(n, t) for n, t in net.state_dict(keep_vars=False).items() if n in keys and t.is_floating_point()]
+    if not tensors:
+        return None
+    ok = torch.stack([torch.isfinite(t).all() for _, t in tensors])
+    if bool(ok.all()):
+        return None
+    return tensors[int((~ok).nonzero()[0])][0]

@@ -1,5 +1,9 @@
 """Running a trained network on frames: what ``predict``, ``eval`` and ``demo --model`` share.
 
+Weights come from :func:`read_weights` / :func:`load_network`, the one loader of ``train --init``,
+``eval`` and ``predict``: a fastsweep checkpoint, a shipped model's name, or OmniMVS's released
+weights, recognised and converted on load.
+
 A checkpoint is bound to a capture's own rig (:func:`bind_network`): the sweep is rebuilt for the
 capture's cameras, its images are resized to the checkpoint rig's image height
 (:func:`capture_scale`, :func:`resize_frame`) and the hypotheses follow the capture's
@@ -11,21 +15,28 @@ panorama from the cameras at the predicted depth.
 
 from __future__ import annotations
 
+import os
 from typing import Callable, Optional
 
 import torch
 import torch.nn.functional as F
 
 from .cameras import Rig
-from .checkpoint import unwrap
+from .checkpoint import FORMAT, as_checkpoint, load_learnt, model_from_checkpoint, read_torch_file, unwrap
 from .geometry import equirect_rays, index_to_inverse_depth, normals_from_index_plane_fit
 from .ops import sweep
 from .types import Prediction
 
-__all__ = ["AMP_CHOICES", "autocast", "bind_network", "capture_scale", "resize_frame", "network_predictor",
+__all__ = ["AMP_CHOICES", "OMNIMVS_DEFAULTS", "autocast", "read_weights", "load_network", "bind_network", "capture_scale", "resize_frame", "network_predictor",
            "predict_frame", "stitch_panorama"]
 
 AMP_CHOICES = ("none", "bf16", "fp16")
+
+# What OmniMVS's own test script builds its network with (run_test_omnimvs.py, dataset.py), which
+# its weights do not record: D, the output size, the latitude span; the rig is fastsweep's default
+# rig (the OmniMVS synthetic rig's geometry) at this image scale: 768x800, the size of OmniMVS's
+# datasets' images, so those run at their own size as OmniMVS runs them
+OMNIMVS_DEFAULTS = {"num_indices": 192, "size": (160, 640), "phi_max_deg": 45.0, "image_scale": 1.0}
 
 
 def autocast(device: torch.device, amp: str):
@@ -34,6 +45,65 @@ def autocast(device: torch.device, amp: str):
         raise ValueError(f"amp: expected one of {AMP_CHOICES}, got {amp!r}")
     dtype = torch.bfloat16 if amp == "bf16" else torch.float16
     return torch.autocast(torch.device(device).type, dtype=dtype, enabled=amp != "none")
+
+
+def read_weights(spec) -> dict:
+    """The checkpoint dict (:mod:`fastsweep.checkpoint`'s layout, tensors on the CPU) of ``spec``:
+
+    * a fastsweep checkpoint (``checkpoint.pt`` or ``model.pt`` of ``fastsweep train``);
+    * the name of a shipped model (:mod:`fastsweep.models`, its weights sha256-checked);
+    * OmniMVS's released weights (hyu-cvlab/omnimvs-pytorch: ``omnimvs_plus_ft.pt``, a
+      ``.pt`` / ``.pth`` state dict with the official names, ``module.``-prefixed or in
+      run_test_omnimvs.py's ``{"CH", "net_state_dict"}``), converted by
+      :func:`fastsweep.models.convert_omnimvs` into the ``variant="omnimvs"`` network: C and the
+      input channels from the weights, D, size and latitudes from :data:`OMNIMVS_DEFAULTS`, the
+      default rig; ``step`` None.
+
+    ``ckpt["weights"]`` says what was read: ``{"path", "kind"}``, kind ``"fastsweep checkpoint"``,
+    ``"shipped model"`` or ``"OmniMVS snapshot"``. A file that is none of them is refused in one
+    line naming it.
+    """
+    from .models import is_omnimvs_state, resolve_checkpoint
+
+    path = resolve_checkpoint(spec)
+    obj = read_torch_file(path)
+    if is_omnimvs_state(obj):
+        ckpt, kind = _omnimvs_checkpoint(obj, path), "OmniMVS snapshot"
+    else:
+        ckpt = as_checkpoint(obj, path)
+        kind = "fastsweep checkpoint" if os.path.isfile(os.fspath(spec)) else "shipped model"
+    ckpt["weights"] = {"path": os.path.abspath(path), "kind": kind}
+    return ckpt
+
+
+def _omnimvs_checkpoint(obj: dict, path: str) -> dict:
+    from . import __version__
+    from .models import convert_omnimvs, omnimvs_config
+    from .nn import OmniMVSNet
+    from .synthetic import default_rig
+
+    try:
+        state, config = convert_omnimvs(obj), omnimvs_config(obj)
+    except ValueError as e:
+        raise ValueError(f"{path}: OmniMVS's weights, but {e}") from None
+    rig = default_rig(OMNIMVS_DEFAULTS["image_scale"])
+    cameras = int(state["hourglass.fusion.conv.weight"].shape[1]) // config["base_channels"]
+    if cameras != len(rig):
+        raise ValueError(f"{path}: OmniMVS's weights for {cameras} cameras; OmniMVS's rig (fastsweep's default "
+                         f"rig) has {len(rig)}")
+    net = OmniMVSNet(rig, **config, num_indices=OMNIMVS_DEFAULTS["num_indices"], size=OMNIMVS_DEFAULTS["size"],
+                     phi_max_deg=OMNIMVS_DEFAULTS["phi_max_deg"], normals=False)
+    load_learnt(net, state, path)
+    return {"format": FORMAT, "model": dict(net.config), "rig": rig.to_dict(),
+            "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}, "optimizer": None,
+            "step": None, "extra": {}, "versions": {"fastsweep": str(__version__)}}
+
+
+def load_network(spec, map_location="cpu", ops: Optional[str] = None):
+    """``(net, ckpt)``: the ``OmniMVSNet`` of any weights :func:`read_weights` reads, in eval
+    mode on ``map_location`` (a device); ``ops`` overrides the saved op choice."""
+    ckpt = read_weights(spec)
+    return model_from_checkpoint(ckpt, map_location, ops, ckpt["weights"]["path"]), ckpt
 
 
 def bind_network(net, rig: Rig, min_depth: Optional[float] = None):
@@ -56,15 +126,7 @@ def bind_network(net, rig: Rig, min_depth: Optional[float] = None):
         raise ValueError(f"rig: the network was trained for {len(net.rig)} cameras, the capture has {len(rig)}")
     device = next(net.parameters()).device
     fresh = OmniMVSNet(rig, **{**net.config, "min_depth": md})
-    learnt = {n for n, _ in fresh.named_parameters()}
-    for mn, m in fresh.named_modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            learnt |= {f"{mn}.{bn}" if mn else bn for bn, _ in m.named_buffers(recurse=False)}
-    state = net.state_dict()
-    missing = sorted(learnt - state.keys())
-    if missing:
-        raise ValueError(f"net: cannot rebind, its state has no {missing[:3]}")
-    fresh.load_state_dict({k: v for k, v in state.items() if k in learnt}, strict=False)
+    load_learnt(fresh, net.state_dict(), "net")
     return fresh.to(device).train(net.training)
 
 

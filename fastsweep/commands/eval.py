@@ -192,7 +192,7 @@ def _paper_config(args, net, ckpt):
 def evaluate_command(args) -> int:
     import json
 
-    from ..checkpoint import load_model
+    from ..inference import load_network
     from ..evaluate import (evaluate_classical, evaluate_network, format_paper_tables, format_table, json_safe,
                             overall, paper_rows)
     from ..models import resolve_checkpoint
@@ -203,7 +203,7 @@ def evaluate_command(args) -> int:
     protocol = PROTOCOLS[args.protocol].with_frames("paper" if args.paper_frames else "test")
     dev = resolve_device(args.device)
     path = resolve_checkpoint(args.checkpoint)
-    net, ckpt = load_model(path, map_location=dev, ops=args.ops)
+    net, ckpt = load_network(path, map_location=dev, ops=args.ops)
     config = _paper_config(args, net, ckpt) if args.compare else None
     # every dataset's files are checked before any frame is evaluated
     if args.data is not None:

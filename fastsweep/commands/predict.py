@@ -89,7 +89,7 @@ def predict_command(args) -> int:
 
     from .. import data
     from ..cameras import Rig
-    from ..checkpoint import load_model
+    from ..inference import load_network
     from ..export import write_frame
     from ..inference import bind_network, capture_scale, predict_frame, resize_frame, stitch_panorama
     from ..models import resolve_checkpoint
@@ -101,7 +101,7 @@ def predict_command(args) -> int:
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise CommandError(f"--out: {args.out} exists and is not a folder")
     dev = resolve_device(args.device)
-    net, ckpt = load_model(path, map_location=dev, ops=args.ops)
+    net, ckpt = load_network(path, map_location=dev, ops=args.ops)
     md_config = Rig.from_omnimvs_config(os.path.join(root, "config.yaml")).min_depth
     md = args.min_depth if args.min_depth is not None else (md_config if md_config is not None else net.min_depth)
     ds = data.OmniMVSDataset(root, size=net.size, num_indices=net.num_indices, split=None, min_depth=md,

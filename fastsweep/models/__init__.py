@@ -34,7 +34,7 @@ import os
 from dataclasses import dataclass, field
 
 __all__ = ["DEFAULT", "ModelInfo", "list_models", "model_info", "weights_path", "load_pretrained",
-           "resolve_checkpoint", "package", "main", "convert_omnimvs", "omnimvs_config"]
+           "resolve_checkpoint", "package", "main", "convert_omnimvs", "omnimvs_config", "is_omnimvs_state"]
 
 DEFAULT = "omnimvs_c4_synthetic"
 FOLDER = os.path.dirname(os.path.abspath(__file__))
@@ -254,6 +254,18 @@ def _omnimvs_state(state_dict) -> dict:
     if "net_state_dict" in state_dict:  # run_test_omnimvs.py's snapshot: {"CH", "net_state_dict", ...}
         state_dict = state_dict["net_state_dict"]
     return {(k[len("module."):] if k.startswith("module.") else k): v for k, v in state_dict.items()}
+
+
+def is_omnimvs_state(obj) -> bool:
+    """Whether ``obj`` (a loaded ``.pt`` / ``.pth``) is OmniMVS's weights: its state dict (the
+    official names, ``module.``-prefixed too) or run_test_omnimvs.py's snapshot ``{"CH",
+    "net_state_dict"}`` — not a fastsweep checkpoint (which has a ``"format"``)."""
+    if not isinstance(obj, dict) or "format" in obj:
+        return False
+    sd = obj.get("net_state_dict", obj)
+    return isinstance(sd, dict) and any(
+        isinstance(k, str) and k.removeprefix("module.").startswith(("feature_layers.", "cost_computes."))
+        for k in sd)
 
 
 def omnimvs_config(state_dict) -> dict:
