@@ -19,8 +19,13 @@ test split, measured by :func:`fastsweep.evaluate.evaluate` as ``fastsweep eval`
 Output folder (``out``): ``checkpoint.pt`` (weights, optimiser, step, config, rig, RNG state and
 the partial log window: what ``resume`` continues from exactly), ``model.pt`` at the end (no
 optimiser state: the file to ship or pass to ``eval`` / ``predict``), ``metrics.jsonl`` (one
-JSON object per logged step and per validation), ``loss.png`` and ``val.png``, ``config.json``.
-A fresh run refuses a folder that holds a run.
+JSON object per logged step and per validation), ``loss.png`` and ``val.png``, ``config.json``,
+``summary.json`` (what :func:`train` returns, less the history). A fresh run refuses a folder that
+holds a run; ``resume`` continues a run in its own folder or in one that holds no run (its history
+copied there) and keeps the run's fields; ``init`` starts a new run from weights (a fastsweep
+checkpoint, a shipped model, OmniMVS's released weights: :func:`fastsweep.inference.read_weights`)
+for the run's rig, with the weights' network. No checkpoint is written before its steps' loss and
+its weights are found finite.
 
 Multi-GPU: under ``torchrun --nproc-per-node N -m fastsweep train ...``, ``batch_size`` is the
 global batch (the paper's 4), split over the ranks; each rank renders its own share of the step's

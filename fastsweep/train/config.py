@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Optional
 
-__all__ = ["TrainConfig", "LOSSES", "RUN_FIELDS"]
+__all__ = ["TrainConfig", "LOSSES", "RUN_FIELDS", "INIT_FIELDS", "DEFAULTS", "flag", "show", "given_fields"]
 
 LOSSES = ("conf", "ent", "conf+normal")
 
@@ -16,6 +16,14 @@ LOSSES = ("conf", "ent", "conf+normal")
 RUN_FIELDS = ("loss", "base_channels", "variant", "in_channels", "transfer", "num_indices", "size", "image_scale", "rig", "data", "split", "min_depth",
               "phi_max_deg", "seed", "scene_pool", "batch_size", "lr", "momentum", "weight_decay", "lambda_c",
               "lambda_h", "entropy_k", "lambda_n", "lambda_v", "val_scenes", "amp")
+
+# fields of the network that ``init`` weights fix: a run from them takes theirs, and refuses a
+# given value that differs (the weights would not fit, or would answer for other hypotheses)
+INIT_FIELDS = ("variant", "base_channels", "num_indices", "in_channels", "transfer")
+
+# the command-line flag of a field where it is not "--" + the name with dashes
+_FLAGS = {"transfer": "--no-transfer", "time_budget_s": "--time-budget", "progress": "--no-progress",
+          "phi_max_deg": "phi_max_deg"}  # no flag: the field's name
 
 
 @dataclass
@@ -64,8 +72,12 @@ class TrainConfig:
     ops: str = "fused"
     activation_checkpoint: bool = False
     resume: Optional[str] = None  # a checkpoint path, or "auto": <out>/checkpoint.pt
+    init: Optional[str] = None  # weights to start from (fresh optimiser, step 0): see fastsweep.inference.read_weights
     progress: bool = True
     extra: dict = field(default_factory=dict)  # recorded in the checkpoints (e.g. the command line)
+    # the fields the user set (the command line's flags); None: those that differ from their
+    # default. resume and init refuse a given value that conflicts with the run or the weights
+    given: Optional[tuple] = None
 
     def __post_init__(self):
         self.size = tuple(int(s) for s in self.size)
@@ -84,7 +96,9 @@ class TrainConfig:
             raise ValueError(f"in_channels: expected 1 (grey) or 3 (colour), got {self.in_channels!r}")
         if self.ops not in ("fused", "reference"):
             raise ValueError(f"ops: expected 'fused' or 'reference', got {self.ops!r}")
-        at_least = {"batch_size": 1, "base_channels": 1, "num_indices": 2, "log_every": 1, "steps": 0,
+        # steps >= 1: a run of no steps would only validate (minutes at the default sizes) and
+        # save the initial weights
+        at_least = {"batch_size": 1, "base_channels": 1, "num_indices": 2, "log_every": 1, "steps": 1,
                     "val_scenes": 0, "val_every": 0, "ckpt_every": 0}
         for name, lo in at_least.items():
             v = getattr(self, name)
@@ -114,8 +128,42 @@ class TrainConfig:
             raise ValueError(f"time_budget_s: expected a positive number of seconds, got {self.time_budget_s!r}")
         if self.data is not None and self.image_scale != 1.0:
             raise ValueError("image_scale: not supported with data (the dataset's images are used as they are)")
+        if self.init is not None and self.resume is not None:
+            raise ValueError("init: --init starts a new run from weights, --resume continues a run from its "
+                             "checkpoint: give one of them")
+        if self.given is not None:
+            self.given = tuple(self.given)
+            unknown = sorted(set(self.given) - set(DEFAULTS))
+            if unknown:
+                raise ValueError(f"given: {unknown} are not TrainConfig fields")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["size"] = list(self.size)
         return d
+
+
+DEFAULTS = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.default is not dataclasses.MISSING}
+
+
+def given_fields(cfg: TrainConfig) -> set:
+    """The fields the user set: ``cfg.given``, or, when None (a config made in Python), the
+    fields whose value differs from their default."""
+    if cfg.given is not None:
+        return set(cfg.given)
+    return {name for name, default in DEFAULTS.items() if getattr(cfg, name) != default}
+
+
+def flag(name: str) -> str:
+    """The ``fastsweep train`` flag of field ``name`` (``size`` -> ``--size``)."""
+    return _FLAGS.get(name, "--" + name.replace("_", "-"))
+
+
+def show(name: str, value) -> str:
+    """A field's value as its flag takes it (``size`` as WxH)."""
+    if name == "size" and value is not None:
+        h, w = value
+        return f"{w}x{h}"
+    if isinstance(value, bool) or value is None:
+        return f"{name}={value}"
+    return str(value)

@@ -18,14 +18,16 @@ class MetricsLog:
 
     A resumed run keeps the rows of the interrupted one up to the step it resumes from, less the
     rows that only the end of a run writes (``"final": true``: the flush of a partial window and
-    the last validation), so its log equals an uninterrupted run's.
+    the last validation), so its log equals an uninterrupted run's. They are read from ``source``
+    (the run's own log in the folder it was resumed from) when given, else from ``path``.
     """
 
-    def __init__(self, path: str, resume_step: Optional[int], write: bool):
+    def __init__(self, path: str, resume_step: Optional[int], write: bool, source: Optional[str] = None):
         self.path, self.write_enabled = path, write
         self.rows = []
-        if resume_step is not None and os.path.exists(path):
-            with open(path) as fh:
+        source = source or path
+        if resume_step is not None and os.path.exists(source):
+            with open(source) as fh:
                 rows = [json.loads(line) for line in fh if line.strip()]
             self.rows = [r for r in rows if r.get("step", 0) <= resume_step
                          and not (r.get("final") and r.get("step") == resume_step)]
@@ -65,50 +67,86 @@ class Window:
     def state(self) -> dict:
         return {"sum": {k: float(v) for k, v in self.sum.items()}, "n": self.n, "scenes": self.scenes}
 
-    def row(self, step: int, lr: float, t_start: float) -> dict:
+    def check(self, step: int, kept: str = "the last checkpoint is kept") -> None:
+        """``FloatingPointError`` naming the step when a loss of this window's steps was not
+        finite (one device sync: NaN and ±inf survive the sum)."""
+        loss = self.sum.get("loss")
+        if loss is not None and not math.isfinite(float(loss)):
+            raise FloatingPointError(f"loss: {float(loss) / max(self.n, 1)} in the steps up to {step} (the weights "
+                                     f"are no longer finite; {kept})")
+
+    def row(self, step: int, lr: float, t_start: float, kept: str = "the last checkpoint is kept") -> dict:
         """The log row of this window (the loop's only device sync, once per row); raises
         ``FloatingPointError`` naming the step on a non-finite loss."""
+        self.check(step, kept)
         sums = {k: float(v) for k, v in self.sum.items()}
         dt = max(time.time() - self.t, 1e-9)
-        row = {"kind": "train", "step": step, **{k: v / self.n for k, v in sums.items()},
-               "scenes_per_s": self.scenes / dt,
-               # host time spent rendering/loading: the share of the step when the host is the limit
-               "data_cpu_share": self.data_s / dt, "lr": lr, "time_s": time.time() - t_start}
-        if not math.isfinite(row["loss"]):
-            raise FloatingPointError(f"loss: {row['loss']} in the steps up to {step} (the weights are no longer "
-                                     "finite; the last checkpoint is kept)")
-        return row
+        return {"kind": "train", "step": step, **{k: v / self.n for k, v in sums.items()},
+                "scenes_per_s": self.scenes / dt,
+                # host time spent rendering/loading: the share of the step when the host is the limit
+                "data_cpu_share": self.data_s / dt, "lr": lr, "time_s": time.time() - t_start}
 
 
 class Progress:
-    """tqdm when installed, else a one-line bar on stderr."""
+    """What a person watching a run sees on stderr: a line per phase (:meth:`say`: set-up,
+    rendering the validation scenes, each validation) and, from :meth:`start`, a bar that moves
+    every step (:meth:`step`: tqdm when installed, else a one-line bar). Silent when disabled."""
 
-    def __init__(self, total: int, initial: int, enabled: bool):
+    def __init__(self, enabled: bool):
         self.enabled, self.bar = enabled, None
-        self.total, self.n = total, initial
-        if enabled:
-            try:
-                from tqdm import tqdm
+        self.total = self.n = 0
+        self.postfix = {}
 
-                self.bar = tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True)
-            except ImportError:
-                self.bar = None
-
-    def update(self, n: int, postfix: dict):
-        self.n += n
+    def say(self, text: str) -> None:
         if not self.enabled:
             return
-        text = " ".join(f"{k}={v}" for k, v in postfix.items())
         if self.bar is not None:
-            self.bar.set_postfix_str(text, refresh=False)
-            self.bar.update(n)
-        else:
-            k = int(24 * self.n / max(self.total, 1))
-            sys.stderr.write(f"\r[{'#' * k}{'.' * (24 - k)}] {self.n}/{self.total} {text}   ")
-            sys.stderr.flush()
+            self.bar.write(text, file=sys.stderr)  # above the bar, which redraws below it
+            return
+        if self.total:  # the fallback bar owns the line: end it first
+            sys.stderr.write("\n")
+        sys.stderr.write(text + "\n")
+        sys.stderr.flush()
+        if self.total:
+            self.draw()
 
-    def close(self):
+    def start(self, total: int, initial: int) -> None:
+        self.total, self.n = total, initial
+        if not self.enabled:
+            return
+        try:
+            from tqdm import tqdm
+
+            # mininterval 0: a step is the unit a person waits for (seconds on a CPU), draw each
+            self.bar = tqdm(total=total, initial=initial, desc="train", unit="step", dynamic_ncols=True,
+                            mininterval=0, file=sys.stderr)
+        except ImportError:
+            self.bar = None
+            self.draw()
+
+    def step(self, postfix: dict) -> None:
+        """One step done; ``postfix`` (e.g. ``{"loss": 1.23}``) updates what the bar shows."""
+        self.n += 1
+        self.postfix.update(postfix)
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.set_postfix_str(self.text(), refresh=False)
+            self.bar.update(1)
+        else:
+            self.draw()
+
+    def text(self) -> str:
+        return " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in self.postfix.items())
+
+    def draw(self) -> None:
+        k = int(24 * self.n / max(self.total, 1))
+        sys.stderr.write(f"\rtrain [{'#' * k}{'.' * (24 - k)}] {self.n}/{self.total} {self.text()}   ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-        elif self.enabled:
+        elif self.enabled and self.total:
             sys.stderr.write("\n")
+        self.bar, self.total = None, 0

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from ..evaluate import evaluate_network
 
-__all__ = ["VALIDATION_KEYS", "validate"]
+__all__ = ["VALIDATION_KEYS", "validate", "describe"]
 
 # training-log key -> fastsweep.evaluate measure
 VALIDATION_KEYS = {"mae": "mae", "rms": "rms", "over1": "over1", "over3": "over3", "over5": "over5",
@@ -26,3 +26,12 @@ def validate(net, batches, amp: str = "none", protocol="omnimvs") -> dict:
         return {}
     m = evaluate_network(net, batches, amp=amp, plane_fit=False, protocol=protocol)["measures"]
     return {k: m[v] for k, v in VALIDATION_KEYS.items() if v in m}
+
+
+def describe(measures: dict) -> str:
+    """The measures of :func:`validate` in one line, for a person (``MAE 2.52  RMS 4.93 ...``)."""
+    shown = (("MAE", "mae", ".2f"), ("RMS", "rms", ".2f"), (">1%", "over1", ".1f"), (">3%", "over3", ".1f"),
+             (">5%", "over5", ".1f"), ("AUC c_hat", "auc_conf", ".1f"), ("OptAUC", "opt_auc", ".1f"),
+             ("normals (deg)", "normal_deg", ".1f"))
+    return "  ".join(f"{label} {measures[k]:{fmt}}" for label, k, fmt in shown
+                     if isinstance(measures.get(k), (int, float))) or "no measures"
