@@ -38,7 +38,7 @@ def _files(tmp_path):
     run = tmp_path / "old_run"
     run.mkdir()
     (run / "metrics.jsonl").write_text(json.dumps({"kind": "train", "step": 1, "loss": 1.0}) + "\n")
-    return {"DIR": str(folder), "TEXT": str(text), "RUN": str(run), "MISSING": str(tmp_path / "missing"),
+    return {"DIR": str(folder), "TEXT": str(text), "UNDER_TEXT": str(text / "run"), "RUN": str(run), "MISSING": str(tmp_path / "missing"),
             "SUNNY": str(SAMPLES / "sunny_single"), "OUT": str(tmp_path / "out")}
 
 
@@ -88,6 +88,14 @@ CASES = [
     (["train", "--out", "OUT", "--data", "MISSING"], "missing: dataset folder not found"),
     (["train", "--out", "OUT", "--rig", "MISSING"], "missing: rig config not found"),
     (["train", "--out", "OUT", "--data", "SUNNY", "--image-scale", "0.5"], "image_scale: not supported with data"),
+    (["train", "--out", "TEXT"], "--out: "),
+    (["train", "--out", "UNDER_TEXT"], "--out: "),
+    (["train", "--out", "RUN", "--resume", "TEXT"], "holds another training run"),
+    (["train", "--out", "OUT", "--steps", "0"], "--steps: expected a positive integer"),
+    (["train", "--out", "OUT", "--init", "MISSING"], "missing: checkpoint not found"),
+    (["train", "--out", "OUT", "--init", "TEXT"], "notes.txt: not a fastsweep checkpoint"),
+    (["train", "--out", "OUT", "--init", "no_such_model"], "no shipped model 'no_such_model'"),
+    (["train", "--out", "OUT", "--init", "TEXT", "--resume"], "not allowed with argument"),
     (["bogus"], "unknown command 'bogus'"),
 ]
 if NO_CUDA:
@@ -143,3 +151,46 @@ def test_every_option_has_help_and_no_doubled_default():
     from fastsweep.commands import train
 
     assert "(default: 640x160)" in " ".join(train.build_parser().format_help().split())
+
+
+def test_train_refuses_a_file_as_out_before_torch_loads(tmp_path):
+    """``train --out FILE`` is the likeliest mistake: answered at once, naming --out (not after
+    the set-up, as ``[Errno 17] File exists``)."""
+    import subprocess
+    import sys
+
+    text = tmp_path / "notes.txt"
+    text.write_text("not a folder\n")
+    code = ("import sys\nfrom fastsweep.cli import main\nrc = main(sys.argv[1:])\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\nsys.exit(rc)\n")
+    for out in (text, text / "run"):
+        r = subprocess.run([sys.executable, "-c", code, "train", "--out", str(out)], capture_output=True, text=True,
+                           cwd=pathlib.Path(__file__).resolve().parents[1], timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines() == [f"fastsweep train: --out: {out} exists and is not a folder"
+                                                 if out == text else
+                                                 f"fastsweep train: --out: {text} is a file, so {out} cannot be a folder"]
+    assert text.read_text() == "not a folder\n"
+
+
+def test_train_help_shows_the_shipped_models_cpu_recipe():
+    """``train --help`` ends with a CPU-sized example: the shipped model's recipe (its
+    metadata's train_config), which the README shows too."""
+    import shlex
+
+    from fastsweep.commands import train
+    from fastsweep.models import model_info
+
+    text = train.build_parser().format_help()
+    assert "\nexamples:\n" in text
+    line = next(x for x in text.replace("\\\n", " ").splitlines() if "--device cpu" in x)
+    argv = shlex.split(line)
+    assert argv[:3] == ["OMP_NUM_THREADS=1", "fastsweep", "train"]
+    args = train.build_parser().parse_args(argv[3:])
+    recipe = model_info().recipe["train_config"]
+    for name in ("base_channels", "num_indices", "image_scale", "scene_pool", "loss", "device", "val_every",
+                 "ckpt_every", "variant", "in_channels", "batch_size", "lr", "momentum"):
+        assert getattr(args, name) == recipe[name], name
+    assert list(args.size) == recipe["size"] and args.steps == model_info().meta["step"]
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert " ".join(argv) in " ".join(readme.replace("\\\n", " ").split())

@@ -5,6 +5,7 @@ combined batch."""
 import json
 import math
 import os
+import re
 import sys
 import traceback
 import socket
@@ -301,3 +302,288 @@ def test_a_non_finite_loss_stops_naming_the_step_and_keeps_the_checkpoint(tmp_pa
         train(TrainConfig(out=str(tmp_path), steps=4, batch_size=1, loss="conf", val_scenes=0, ckpt_every=2,
                           log_every=1, **TINY))
     assert load_checkpoint(tmp_path / "checkpoint.pt")["step"] == 2  # the last good one, not overwritten
+
+
+# ---- no checkpoint keeps a non-finite run (issue 24.4) ------------------------------------------
+
+def _poison_at(monkeypatch, call, what):
+    """Replace the loop's step so that its ``call``-th call (0-based) goes wrong after the real
+    step: ``what="loss"`` reports a NaN loss, ``"weights"`` leaves a NaN weight behind a finite
+    loss (the update itself went wrong, which only the next step's loss would show)."""
+    import fastsweep.train.loop as loop
+
+    real, calls = loop.train_step, []
+
+    def step(net, optimizer, batch, cfg, dist=None):
+        parts = real(net, optimizer, batch, cfg, dist)
+        if len(calls) == call:
+            if what == "loss":
+                parts = {k: v * float("nan") for k, v in parts.items()}
+            else:
+                with torch.no_grad():
+                    next(net.parameters()).view(-1)[0] = float("nan")
+        calls.append(1)
+        return parts
+
+    monkeypatch.setattr(loop, "train_step", step)
+
+
+def _all_finite(ckpt):
+    return all(torch.isfinite(v).all() for v in ckpt["state_dict"].values() if v.is_floating_point())
+
+
+@pytest.mark.parametrize("what, log_every, says", [
+    # a log row every 10 steps, a checkpoint every step: step 3's NaN loss must stop the run at
+    # step 3's checkpoint, not be written into it (and the next) unchecked
+    ("loss", 10, r"loss: nan in the steps up to 3 .*the last checkpoint, step 2, is kept"),
+    # step 3's loss is finite, its update leaves a NaN weight: checkpoint 3 must not be written
+    ("weights", 1, r"weights: .* is not finite after step 3.*the last checkpoint, step 2, is kept"),
+])
+def test_no_checkpoint_keeps_a_non_finite_step(what, log_every, says, tmp_path, monkeypatch):
+    _poison_at(monkeypatch, 2, what)
+    with pytest.raises(FloatingPointError, match=says):
+        train(TrainConfig(out=str(tmp_path), steps=4, batch_size=1, loss="conf", val_scenes=0, ckpt_every=1,
+                          log_every=log_every, **TINY))
+    ckpt = load_checkpoint(tmp_path / "checkpoint.pt")
+    assert ckpt["step"] == 2 and _all_finite(ckpt)
+    assert not (tmp_path / "model.pt").exists()
+    rows = [json.loads(x) for x in open(tmp_path / "metrics.jsonl")]
+    assert all(math.isfinite(r["loss"]) for r in rows) and len(rows) == (3 if log_every == 1 else 0)
+
+
+def test_the_end_of_a_run_keeps_no_non_finite_weights(tmp_path, monkeypatch):
+    # no checkpoint during the run: the last step's update goes wrong, the end must not save it
+    _poison_at(monkeypatch, 1, "weights")
+    with pytest.raises(FloatingPointError, match=r"after step 2.*no checkpoint of this run was written"):
+        train(TrainConfig(out=str(tmp_path), steps=2, batch_size=1, loss="conf", val_scenes=0, ckpt_every=0,
+                          log_every=1, **TINY))
+    assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "model.pt").exists()
+
+
+# ---- resume lands where it belongs and keeps the run as it was (issues 24.5, 24.6) ---------------
+
+def _mtimes(folder):
+    return {p.name: p.stat().st_mtime_ns for p in folder.iterdir()}
+
+
+def test_resume_refuses_another_runs_folder_and_carries_the_history_into_an_empty_one(tmp_path):
+    common = dict(batch_size=1, loss="conf", val_scenes=0, ckpt_every=0, log_every=1, **TINY)
+    b, a, c = tmp_path / "b", tmp_path / "a", tmp_path / "c"
+    train(TrainConfig(out=str(b), steps=2, **common))
+    train(TrainConfig(out=str(a), steps=1, seed=1, **common))
+    before_a, before_b = _mtimes(a), _mtimes(b)
+    with pytest.raises(FileExistsError) as e:
+        train(TrainConfig(out=str(a), steps=3, resume=str(b / "checkpoint.pt"), **common))
+    assert str(a) in str(e.value) and str(b) in str(e.value) and "another training run" in str(e.value)
+    assert _mtimes(a) == before_a  # run A untouched
+    moved = train(TrainConfig(out=str(c), steps=3, resume=str(b / "checkpoint.pt"), **common))
+    assert _mtimes(b) == before_b  # resuming elsewhere leaves the source run as it was
+    rows = [json.loads(x) for x in open(c / "metrics.jsonl")]
+    assert [r["step"] for r in rows if r["kind"] == "train"] == [1, 2, 3]
+    assert load_checkpoint(c / "checkpoint.pt")["step"] == 3
+    # the same as resuming B in place
+    here = train(TrainConfig(out=str(b), steps=3, resume="auto", **common))
+    assert losses_of(moved) == losses_of(here)
+    _same_state(load_checkpoint(c / "checkpoint.pt")["state_dict"], load_checkpoint(b / "checkpoint.pt")["state_dict"])
+
+
+def _older_checkpoint(path, *dropped):
+    """The checkpoint as a fastsweep without the ``dropped`` run fields would have written it."""
+    ckpt = torch.load(path, weights_only=True)
+    for name in dropped:
+        del ckpt["extra"]["train_config"][name]
+    torch.save(ckpt, path)
+
+
+def test_resume_keeps_the_run_fields_and_refuses_a_flag_that_conflicts(tmp_path, capsys):
+    out = tmp_path / "run"
+    train(TrainConfig(out=str(out), steps=1, batch_size=1, loss="conf", val_scenes=0, ckpt_every=0, log_every=1,
+                      **TINY))
+    _older_checkpoint(out / "checkpoint.pt", "in_channels", "transfer")
+    before = _mtimes(out)
+    for flags, says in ((["--in-channels", "3"], "--in-channels: the run being resumed has 1, the command gives 3"),
+                        (["--no-transfer"], "--no-transfer: the run being resumed has transfer=True, the command "
+                                            "gives transfer=False"),
+                        (["--base-channels", "2", "--seed", "5"], "--seed: the run being resumed has 0, the command "
+                                                                   "gives 5")):
+        capsys.readouterr()
+        assert main(["--out", str(out), "--resume", "--steps", "2", "--no-progress"] + flags) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and says in err[0], err
+        assert "--base-channels" not in err[0]  # given, but the run's own value: no conflict
+    assert _mtimes(out) == before
+    # from Python, a value other than the default counts as given
+    with pytest.raises(ValueError, match="--base-channels: the run being resumed has 2, the command gives 3"):
+        train(TrainConfig(out=str(out), steps=2, resume="auto", **{**TINY, "base_channels": 3}))
+    # without them the run goes on with the defaults its fields had when it was written
+    r = train(TrainConfig(out=str(out), steps=2, resume="auto", progress=False))
+    assert r["step"] == 2
+    cfg = load_checkpoint(out / "checkpoint.pt")["extra"]["train_config"]
+    assert cfg["in_channels"] == 1 and cfg["transfer"] is True and cfg["base_channels"] == 2
+
+
+# ---- a run shows what it is doing (issue 25.3) --------------------------------------------------
+
+def test_a_run_shows_each_phase_and_moves_the_bar_every_step(tmp_path, capsys):
+    # a log row only every 10 steps: the bar must still move (with the loss) at every one of the 3
+    train(TrainConfig(out=str(tmp_path), steps=3, batch_size=1, loss="conf", val_scenes=1, val_every=3,
+                      ckpt_every=0, log_every=10, **{**TINY, "progress": True}))
+    err = capsys.readouterr().err
+    lines = [x for x in err.replace("\r", "\n").splitlines() if x.strip()]
+
+    def first(text):
+        return next(i for i, x in enumerate(lines) if text in x)
+
+    assert "fastsweep train: paper network C=2, D=32, output 64x32" in lines[0]
+    assert first("rendering 1 held-out synthetic scenes") < first("validating at step 0") \
+        < first("validation at step 0: MAE") < first("1/3") < first("2/3") < first("3/3") \
+        < first("validation at step 3: MAE")
+    for n in (1, 2, 3):
+        assert re.search(rf"{n}/3 .*loss=\d", err), f"no loss on the bar at step {n}"
+
+
+def test_the_command_ends_with_a_summary_and_keeps_the_json_in_the_run_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["--out", str(out), "--steps", "2", "--batch-size", "1", "--loss", "conf", "--base-channels", "2",
+                 "--num-indices", "32", "--size", "64x32", "--image-scale", "0.05", "--val-scenes", "1",
+                 "--log-every", "1", "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert not text.lstrip().startswith("{") and len(text.strip().splitlines()) <= 6
+    assert re.match(r"fastsweep train: steps 1-2 in [\d.]+ s, [\d.]+ scenes/s; loss [\d.]+ at step 2", text)
+    assert "validation (1 held-out synthetic scenes, step 2): MAE" in text and "model.pt" in text
+    summary = json.load(open(out / "summary.json"))
+    assert summary["step"] == 2 and summary["model"] == str(out / "model.pt") and "mae" in summary["last_val"]
+
+
+# ---- fine-tuning from weights: train --init (issue 26.2) ----------------------------------------
+
+def _start_of(monkeypatch):
+    """Record the network's state and the optimiser's at the run's first step."""
+    import fastsweep.train.loop as loop
+
+    real, seen = loop.train_step, {}
+
+    def step(net, optimizer, batch, cfg, dist=None):
+        if not seen:
+            seen.update(state={k: v.clone() for k, v in net.state_dict().items()},
+                        optimizer=len(optimizer.state), net=net)
+        return real(net, optimizer, batch, cfg, dist)
+
+    monkeypatch.setattr(loop, "train_step", step)
+    return seen
+
+
+def _learnt_equal(state, weights, keys):
+    for k in keys:
+        assert torch.equal(state[k], weights[k]), k
+
+
+def test_init_from_a_checkpoint_or_model_starts_a_new_run_with_its_network(tmp_path, monkeypatch):
+    from fastsweep.checkpoint import learnt_keys
+
+    src = tmp_path / "src"
+    train(TrainConfig(out=str(src), steps=2, batch_size=1, loss="conf", val_scenes=0, ckpt_every=0, log_every=1,
+                      **TINY))
+    source = load_checkpoint(src / "checkpoint.pt")
+    for name in ("checkpoint.pt", "model.pt"):
+        seen = _start_of(monkeypatch)
+        out = tmp_path / f"from_{name}"
+        # no network flags: C=2, D=32, 64x32 come from the weights
+        r = train(TrainConfig(out=str(out), init=str(src / name), steps=1, batch_size=1, loss="conf",
+                              image_scale=0.05, val_scenes=0, log_every=1, progress=False))
+        net = seen["net"]
+        assert (net.base_channels, net.num_indices, net.size) == (2, 32, (32, 64))
+        _learnt_equal(seen["state"], source["state_dict"], learnt_keys(net))
+        assert seen["optimizer"] == 0  # a fresh optimiser, no momentum carried
+        assert r["step"] == 1 and [s for s, _ in losses_of(r)] == [1]  # step 0, a log of its own
+        ckpt = load_checkpoint(out / "checkpoint.pt")
+        assert ckpt["step"] == 1 and ckpt["extra"]["init"]["kind"] == "fastsweep checkpoint"
+        assert json.load(open(out / "config.json"))["init"]["path"] == str(src / name)
+
+
+def test_init_for_another_rig_rebuilds_the_sweep(tmp_path, monkeypatch):
+    from conftest import sample_config
+    from fastsweep.checkpoint import learnt_keys
+
+    config = sample_config("sunny_single")
+    src = tmp_path / "src"
+    train(TrainConfig(out=str(src), steps=1, batch_size=1, loss="conf", val_scenes=0, ckpt_every=0, log_every=1,
+                      **TINY))
+    seen = _start_of(monkeypatch)
+    train(TrainConfig(out=str(tmp_path / "ft"), init=str(src / "model.pt"), rig=str(config), steps=1, batch_size=1,
+                      loss="conf", image_scale=0.05, val_scenes=0, log_every=1, progress=False))
+    source = load_checkpoint(src / "model.pt")["state_dict"]
+    _learnt_equal(seen["state"], source, learnt_keys(seen["net"]))
+    assert seen["net"].min_depth == 1.65 and not torch.equal(seen["state"]["sweep.cameras"], source["sweep.cameras"])
+    assert seen["net"].rig.to_dict() == fastsweep.Rig.from_omnimvs_config(config).scaled(0.05).to_dict()
+
+
+def test_init_from_a_shipped_model_by_name(tmp_path, monkeypatch):
+    from fastsweep.checkpoint import learnt_keys
+    from fastsweep.models import weights_path
+
+    seen = _start_of(monkeypatch)
+    # the output size may differ from the weights' (256x64): the sweep is rebuilt for it
+    r = train(TrainConfig(out=str(tmp_path), init="omnimvs_c4_synthetic", size=(32, 64), steps=1, batch_size=1,
+                          image_scale=0.05, val_scenes=0, log_every=1, progress=False))
+    net = seen["net"]
+    assert (net.base_channels, net.num_indices, net.size, net.normals) == (4, 32, (32, 64), True)
+    _learnt_equal(seen["state"], load_checkpoint(weights_path())["state_dict"], learnt_keys(net))
+    assert r["init"]["kind"] == "shipped model" and r["step"] == 1
+
+
+def _omnimvs_snapshot(path, C=2, **kw):
+    from test_nn import official_state_dict
+
+    sd = official_state_dict(C, **kw)
+    torch.save({"CH": C, "net_state_dict": {f"module.{k}": v for k, v in sd.items()}}, path)  # DataParallel's
+    return sd
+
+
+def test_init_from_omnimvs_weights(tmp_path, monkeypatch):
+    from fastsweep.checkpoint import learnt_keys
+    from fastsweep.models import convert_omnimvs
+
+    snap = tmp_path / "omnimvs_tiny.pt"
+    sd = _omnimvs_snapshot(snap)
+    seen = _start_of(monkeypatch)
+    # D is not in OmniMVS's weights (192 by default): the command may choose it
+    r = train(TrainConfig(out=str(tmp_path / "ft"), init=str(snap), loss="ent", num_indices=32, size=(32, 64),
+                          steps=1, batch_size=1, image_scale=0.05, val_scenes=0, log_every=1, progress=False))
+    net = seen["net"]
+    assert (net.variant, net.base_channels, net.in_channels, net.normals) == ("omnimvs", 2, 1, False)
+    _learnt_equal(seen["state"], convert_omnimvs(sd), learnt_keys(net))
+    assert r["init"]["kind"] == "OmniMVS snapshot" and r["step"] == 1
+    # OmniMVS has no normal head for the default loss to train
+    with pytest.raises(ValueError, match=r"--init .*omnimvs_tiny.pt \(OmniMVS snapshot, variant omnimvs\): loss: "
+                                         r"'conf\+normal' needs the normal head"):
+        train(TrainConfig(out=str(tmp_path / "x"), init=str(snap), num_indices=32, size=(32, 64), progress=False))
+
+
+def test_init_refuses_another_network_naming_both(tmp_path, capsys):
+    src = tmp_path / "src"
+    train(TrainConfig(out=str(src), steps=1, batch_size=1, loss="conf", val_scenes=0, ckpt_every=0, log_every=1,
+                      **TINY))
+    snap = tmp_path / "omnimvs_tiny.pt"
+    _omnimvs_snapshot(snap)
+    cases = ((["--init", str(src / "model.pt"), "--base-channels", "4"],
+              "--base-channels: the --init weights (" + str(src / "model.pt") + ", fastsweep checkpoint) have 2, "
+              "the command gives 4"),
+             # given with the default's value: still a conflict
+             (["--init", str(src / "model.pt"), "--num-indices", "96"], "have 32, the command gives 96"),
+             (["--init", str(src / "model.pt"), "--variant", "omnimvs", "--loss", "conf"],
+              "--variant: the --init weights"),
+             (["--init", str(src / "model.pt"), "--in-channels", "3"], "--in-channels: the --init weights"),
+             (["--init", str(src / "model.pt"), "--no-transfer"], "have transfer=True, the command gives transfer=False"),
+             (["--init", str(snap), "--loss", "ent", "--base-channels", "8"],
+              "(" + str(snap) + ", OmniMVS snapshot) have 2, the command gives 8"),
+             (["--init", str(src / "model.pt"), "--resume"], "not allowed with argument"))
+    for flags, says in cases:
+        capsys.readouterr()
+        try:
+            rc = main(["--out", str(tmp_path / "new"), "--steps", "1", "--no-progress"] + flags)
+        except SystemExit as e:
+            rc = e.code
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and says in err[0], (flags, err)
+        assert not (tmp_path / "new").exists()

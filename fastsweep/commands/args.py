@@ -15,7 +15,7 @@ import traceback
 
 __all__ = ["CommandError", "ArgumentParser", "run", "positive_int", "nonnegative_int", "positive_float",
            "nonnegative_float", "probability", "size_wh", "device", "existing_dir", "existing_path", "resolve_device",
-           "DEBUG_ENV"]
+           "output_folder", "given_options", "DEBUG_ENV"]
 
 # set to 1 for the full traceback of an unexpected error
 DEBUG_ENV = "FASTSWEEP_TRACEBACK"
@@ -39,11 +39,16 @@ class _Formatter(argparse.HelpFormatter):
 
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line errors (``prog: argument --x: ...``, exit 2) and the defaults in
-    the help."""
+    the help; ``examples``, a block of command lines, ends the help as written (not re-wrapped)."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, examples: str | None = None, **kwargs):
         kwargs.setdefault("formatter_class", _Formatter)
         super().__init__(*args, **kwargs)
+        self.examples = examples
+
+    def format_help(self):
+        text = super().format_help()
+        return text + ("\nexamples:\n" + self.examples.rstrip("\n") + "\n" if self.examples else "")
 
     def error(self, message):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
@@ -131,6 +136,30 @@ def existing_path(text: str) -> str:
     if not os.path.exists(text):
         raise argparse.ArgumentTypeError(f"{text}: no such file or folder")
     return text
+
+
+def output_folder(path: str, flag: str = "--out") -> str:
+    """``path`` if a folder can be made there (it is one, or nothing is there and the nearest
+    existing folder above is a folder): checked before any work, with no torch import."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CommandError(f"{flag}: {path} exists and is not a folder")
+    above = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(above):
+        above = os.path.dirname(above)
+    if not os.path.isdir(above):
+        raise CommandError(f"{flag}: {above} is a file, so {path} cannot be a folder")
+    return path
+
+
+def given_options(parser: argparse.ArgumentParser, argv) -> set:
+    """The destinations that ``argv`` sets on ``parser`` (an option given with its default value
+    counts; not for ``append`` options). A namespace whose every destination holds a marker is
+    parsed into: argparse fills in defaults only where nothing is set, so a marker left is an
+    option not given."""
+    unset = object()
+    dests = vars(parser.parse_args(argv))
+    parsed = parser.parse_args(argv, namespace=argparse.Namespace(**{d: unset for d in dests}))
+    return {d for d, v in vars(parsed).items() if v is not unset}
 
 
 def resolve_device(name: str):
