@@ -360,6 +360,20 @@ def test_the_end_of_a_run_keeps_no_non_finite_weights(tmp_path, monkeypatch):
     assert not (tmp_path / "checkpoint.pt").exists() and not (tmp_path / "model.pt").exists()
 
 
+def test_an_out_that_is_a_file_is_refused_before_any_work(tmp_path, monkeypatch):
+    import fastsweep.train.loop as loop
+
+    def trip(*a, **k):
+        raise AssertionError("work started before --out was checked")
+
+    monkeypatch.setattr(loop, "Run", trip)
+    text = tmp_path / "notes.txt"
+    text.write_text("a file\n")
+    for out in (text, text / "run"):
+        with pytest.raises(NotADirectoryError, match=f"out: {text} is a file, not a folder"):
+            train(TrainConfig(out=str(out), **TINY))
+
+
 # ---- resume lands where it belongs and keeps the run as it was (issues 24.5, 24.6) ---------------
 
 def _mtimes(folder):
