@@ -601,3 +601,12 @@ def test_init_refuses_another_network_naming_both(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and says in err[0], (flags, err)
         assert not (tmp_path / "new").exists()
+    # weights of a 3-camera network for the 4 cameras of the run's rig
+    from fastsweep.checkpoint import save_checkpoint
+    from fastsweep.nn import OmniMVSNet
+
+    rig = synthetic.default_rig(0.05)
+    three = fastsweep.Rig(rig.cameras[:3], rig.poses[:3], min_depth=1.0)
+    path = save_checkpoint(tmp_path / "three.pt", OmniMVSNet(three, base_channels=2, num_indices=32, size=(32, 64)))
+    with pytest.raises(ValueError, match=r"--init: .*three.pt was trained for 3 cameras, the run's rig has 4"):
+        train(TrainConfig(out=str(tmp_path / "new"), init=str(path), loss="conf", image_scale=0.05, progress=False))

@@ -17,7 +17,8 @@ Use::
     print(model_info().recipe["command"], model_info().measures)
 
 and on the command line ``fastsweep predict omnimvs_c4_synthetic --data DIR`` (a shipped name
-works wherever a checkpoint path does). ``python -m fastsweep.models package CKPT --name N
+works wherever a checkpoint path does, and so does a file of OmniMVS's released weights:
+:func:`fastsweep.inference.read_weights`). ``python -m fastsweep.models package CKPT --name N
 --command "..." --eval eval.json`` installs a trained checkpoint here with its metadata.
 
 OmniMVS's own released weights (hyu-cvlab/omnimvs-pytorch) run through fastsweep's ops as the

@@ -172,7 +172,7 @@ class Run:
             torch.backends.cudnn.benchmark = True
         self.rig = training_rig(cfg)
         if init is not None and len(init["rig"]["cameras"]) != len(self.rig):
-            raise ValueError(f"init: {cfg.init} was trained for {len(init['rig']['cameras'])} cameras, the run's rig "
+            raise ValueError(f"--init: {cfg.init} was trained for {len(init['rig']['cameras'])} cameras, the run's rig "
                              f"has {len(self.rig)}")
         torch.manual_seed(cfg.seed)  # the same initial weights on every rank
         self.net = build_network(cfg, self.rig).to(self.device)
@@ -197,8 +197,8 @@ class Run:
         self.source = training_source(cfg, self.rig, self.device, dist)
         t0 = time.time()
         if self.main and cfg.val_scenes > 0:
-            self.progress.say(f"validation: {'loading the test frames of ' + cfg.data if cfg.data else 'rendering'} "
-                              f"{cfg.val_scenes} {'' if cfg.data else 'held-out synthetic scenes '}...")
+            self.progress.say(f"validation: loading up to {cfg.val_scenes} test frames of {cfg.data} ..." if cfg.data
+                              else f"validation: rendering {cfg.val_scenes} held-out synthetic scenes ...")
         self.val_batches, self.val_what = (validation_batches(cfg, self.rig, self.device, max(self.per_rank, 1))
                                            if self.main else ([], ""))
         if self.val_batches:
