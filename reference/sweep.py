@@ -65,7 +65,8 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
             term = fk.gather(2, idx) * wgt[:, None, :].to(acc)
-            out[:, k] += torch.where(inside[:, None, :], term, torch.zeros_like(term))
+            # in place: a zero-filled twin of every term cost a fill and a select per tap (issue 29)
+            out[:, k] += term.masked_fill_(~inside[:, None, :], 0)
     return out.reshape(B, K * C, D, H, W).to(out_dtype or features.dtype)
 
 
@@ -83,7 +84,7 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
             term = g[:, k] * wgt[:, None, :].to(acc)
-            out[:, k].scatter_add_(2, idx, torch.where(inside[:, None, :], term, torch.zeros_like(term)))
+            out[:, k].scatter_add_(2, idx, term.masked_fill_(~inside[:, None, :], 0))
     return out.reshape(B, K, C, h, w).to(dtype or grad.dtype)
 
 

@@ -4,6 +4,7 @@ against the official network (hyu-cvlab/omnimvs-pytorch ``module/network.py``, r
 list of names and shapes and a functional forward) — at a tiny size that keeps all five levels
 (C = 2, D = 32, 64×256 output: 1×2×8 at 1/32; 4 cameras of 48×50)."""
 
+import copy
 import io
 import math
 
@@ -172,10 +173,19 @@ def official_costs(sd, feats):
 # ---- building blocks ----------------------------------------------------------------------
 
 
+@pytest.fixture(params=["seam slabs", "padded copy"])
+def wrap_path(request, monkeypatch):
+    """Both ways of wrapping the columns: the seam slabs (CUDA's) and the padded copy (the CPU's)."""
+    import fastsweep.nn.layers as layers
+    monkeypatch.setattr(layers, "CPU_PADDED_COPY", request.param == "padded copy")
+    return request.param
+
+
 @pytest.mark.parametrize("W", [5, 8, 9, 13])
-def test_wrap_convolutions_equal_circular_padding(W):
+def test_wrap_convolutions_equal_circular_padding(W, wrap_path):
     """The zero-padded convolution with its seam columns recomputed equals the convolution of the
-    circularly padded input (and so does the narrow-input fallback), forward and gradient."""
+    circularly padded input (and so does the narrow-input fallback, and the CPU's padded copy),
+    forward and gradient."""
     torch.manual_seed(0)
     for stride in (1, 2):
         for k, p in ((3, 1), (5, 2), (4, 1), (3, 0)):
@@ -205,7 +215,7 @@ def test_wrap_convolutions_equal_circular_padding(W):
     assert torch.autograd.gradcheck(mt, (torch.randn(1, 2, 2, 2, W, dtype=torch.float64, requires_grad=True),))
 
 
-def test_wrap_convolutions_under_bfloat16_autocast():
+def test_wrap_convolutions_under_bfloat16_autocast(wrap_path):
     """The seam slabs run in half precision too (CPU bfloat16 convolutions of output width 1 with
     stride 2 are wrong in torch 2.13: the slabs are kept two columns wide)."""
     torch.manual_seed(0)
@@ -843,3 +853,42 @@ def test_inference_mode_after_loading(frame, tmp_path):
         assert loaded.sweep.cameras.is_inference()
         assert torch.equal(loaded(images, masks).index, want)
         assert torch.equal(loaded(images, masks).index, want)
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_depth_convolutions_equal_the_convolutions(transposed):
+    """The paper's 1×1×17 kernels run on the CPU as one band-matrix product (issue 29: PyTorch's
+    slow path took 8-10x longer): forward, input, weight and bias gradients equal nn.Conv3d /
+    nn.ConvTranspose3d in float64 at every depth the hourglass meets (1 ... 48, kernel shorter
+    and longer than D), both strides, with and without bias; float32 within the tolerance rule."""
+    from fastsweep.nn.layers import DepthConv3d, DepthConvTranspose3d
+
+    torch.manual_seed(0)
+    for D, stride, bias in [(1, 1, False), (2, 2, True), (5, 1, True), (16, 1, False), (16, 2, False), (48, 1, True)]:
+        if transposed:
+            if stride == 1:
+                continue
+            kw = dict(stride=(2, 1, 1), padding=(8, 0, 0), output_padding=(1, 0, 0), bias=bias)
+            ours, theirs = DepthConvTranspose3d(3, 2, (17, 1, 1), **kw), torch.nn.ConvTranspose3d(3, 2, (17, 1, 1), **kw)
+        else:
+            kw = dict(stride=(stride, 1, 1), padding=(8, 0, 0), bias=bias)
+            ours, theirs = DepthConv3d(3, 2, (17, 1, 1), **kw), torch.nn.Conv3d(3, 2, (17, 1, 1), **kw)
+        theirs.load_state_dict(ours.state_dict())
+        x = torch.randn(2, 3, D, 3, 5, dtype=torch.float64)
+
+        def run(m, t, absolute=False):
+            m = copy.deepcopy(m).to(t)
+            if absolute:  # Σ|terms| of every sum: the same op on |x|, |w|, |b|, |g|
+                for p in m.parameters():
+                    p.data.abs_()
+            xi = (x.abs() if absolute else x).to(t).requires_grad_()
+            y = m(xi)
+            g = torch.linspace(-1, 1, y.numel(), dtype=t).reshape(y.shape)
+            return (y, *torch.autograd.grad(y, [xi, *m.parameters()], g.abs() if absolute else g))
+
+        ref64, terms = run(theirs, torch.float64), run(theirs, torch.float64, absolute=True)
+        for name, a, r64 in zip(["out", "dx", "dw", "db"], run(ours, torch.float64), ref64):
+            torch.testing.assert_close(a, r64, rtol=1e-12, atol=1e-12, msg=f"{name} D={D}")
+        for name, a, r, r64, sc in zip(["out", "dx", "dw", "db"], run(ours, torch.float32), run(theirs, torch.float32),
+                                       ref64, terms):
+            tolerance_check(f"{name} D={D}", a, r, r64, scale=sc)

@@ -18,8 +18,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "TransferConv", "SepConv3d", "SepConvTranspose3d",
-           "Conv3dBlock", "ConvTranspose3dBlock", "ResBlock2d"]
+__all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "TransferConv", "DepthConv3d", "DepthConvTranspose3d",
+           "SepConv3d", "SepConvTranspose3d", "Conv3dBlock", "ConvTranspose3dBlock", "ResBlock2d"]
+
+
+# On the CPU the wrap-around convolutions take the padded copy (see _wrap_conv); the tests switch
+# this off to run the seam-slab path, which is the CUDA path, on the CPU too.
+CPU_PADDED_COPY = True
 
 
 def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Tensor:
@@ -46,6 +51,11 @@ def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor
     if p == 0:
         return padded(x)
     W = x.shape[-1]
+    if CPU_PADDED_COPY and x.device.type == "cpu" and W >= p:
+        # On the CPU the padded copy is the cheaper one: each slab's slices of x cost a zero-filled
+        # gradient of x's full size in the backward (SliceBackward), and the stride-1 (1, 3, 3)
+        # convolutions of the CPU training step ran 2x faster forward and backward this way (issue 29)
+        return unpadded_x(torch.cat([x[..., W - p:], x, x[..., :p]], -1))
     if W < 2 * kw + 2 * s:
         # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
         return unpadded_x(x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W))
@@ -172,11 +182,85 @@ class TransferConv(nn.Module):
         def unpadded_x(t):
             return F.conv3d(t, w, self.bias, (1, 2, 2), (0, 1, 0))
 
+        cpu = x.device.type == "cpu"
+        if cpu:
+            # oneDNN's (1, 3, 3) convolution of few channels runs 4x faster forward and backward
+            # in channels-last-3d; with the two layout copies the CPU training step's transfer
+            # convolution took 0.40 s instead of 0.70 s (C = 4, batch 4; issue 29). CUDA: cuDNN as is.
+            x = x.contiguous(memory_format=torch.channels_last_3d)
         out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
+        if cpu:
+            out = out.contiguous()
         return out.reshape(B, KC, *out.shape[2:])
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, wrap_x={self.wrap_x}"
+
+
+def _depth_matrix(w: Tensor, d_in: int, stride: int, padding: int, transposed: bool, output_padding: int = 0):
+    """The band matrix of a convolution along D with a (k, 1, 1) kernel: ``(C_out·D_out, C_in·D_in)``.
+
+    ``w``: the kernel, ``(C_out, C_in, k, 1, 1)`` (``(C_in, C_out, k, 1, 1)`` when ``transposed``).
+    Entry ``(o·D_out + j, i·D_in + d)`` is the tap joining input row d to output row j: index
+    ``d − s·j + p`` of the kernel (``j − s·d + p`` for the transposed convolution), zero outside.
+    """
+    k = w.shape[2]
+    if transposed:
+        d_out = (d_in - 1) * stride - 2 * padding + k + output_padding
+    else:
+        d_out = (d_in + 2 * padding - k) // stride + 1
+    j = torch.arange(d_out, device=w.device)[:, None]
+    d = torch.arange(d_in, device=w.device)[None]
+    tap = j - stride * d + padding if transposed else d - stride * j + padding
+    inside = (tap >= 0) & (tap < k)
+    band = w[:, :, :, 0, 0][:, :, tap.clamp(0, k - 1)] * inside  # (·, ·, D_out, D_in)
+    band = band.transpose(0, 1) if transposed else band  # (C_out, C_in, D_out, D_in)
+    return band.permute(0, 2, 1, 3).reshape(band.shape[0] * d_out, band.shape[1] * d_in), d_out
+
+
+def _depth_as_matmul(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
+                     output_padding: int = 0) -> Tensor:
+    """The (k, 1, 1) convolution of ``x (B, C_in, D, H, W)`` as one matrix product over the
+    flattened ``(C_in·D, H·W)`` volume (a view, no copy): the same sum as the convolution."""
+    B, C_in, D, H, W = x.shape
+    band, d_out = _depth_matrix(w.to(x.dtype), D, stride, padding, transposed, output_padding)
+    out = torch.matmul(band, x.reshape(B, C_in * D, H * W)).reshape(B, -1, d_out, H, W)
+    return out if bias is None else out + bias.to(out.dtype).view(1, -1, 1, 1, 1)
+
+
+def _depth_on_cpu(x: Tensor) -> bool:
+    # On the CPU PyTorch runs these long-kernel convolutions on its slow reference path when the
+    # kernel spans the input (D <= 17: every level of the small networks): the band matrix product
+    # was 8-10x faster at stride 1 forward and backward, and the transposed convolutions' backward
+    # 1.2-6x (bench/bench_train_cpu.py, RESULTS.md). cuDNN is fast: CUDA keeps the convolution.
+    return x.device.type == "cpu"
+
+
+class DepthConv3d(nn.Conv3d):
+    """``nn.Conv3d`` with a (k, 1, 1) kernel along D (the paper's 1×1×17), computed on the CPU as
+    one band-matrix product (:func:`_depth_as_matmul`; the same sum), elsewhere by the convolution.
+
+    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D', H, W)``, as ``nn.Conv3d``.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not _depth_on_cpu(x) or x.ndim != 5:
+            return super().forward(x)
+        return _depth_as_matmul(x, self.weight, self.bias, self.stride[0], self.padding[0], False)
+
+
+class DepthConvTranspose3d(nn.ConvTranspose3d):
+    """``nn.ConvTranspose3d`` with a (k, 1, 1) kernel along D, computed on the CPU as one
+    band-matrix product (the same sum), elsewhere by the transposed convolution.
+
+    ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D', H, W)``, as ``nn.ConvTranspose3d``.
+    """
+
+    def forward(self, x: Tensor, output_size=None) -> Tensor:
+        if not _depth_on_cpu(x) or x.ndim != 5 or output_size is not None:
+            return super().forward(x, output_size)
+        return _depth_as_matmul(x, self.weight, self.bias, self.stride[0], self.padding[0], True,
+                                self.output_padding[0])
 
 
 class SepConv3d(nn.Module):
@@ -202,8 +286,8 @@ class SepConv3d(nn.Module):
         self.spatial = WrapConv3d(in_channels, out_channels, (1, 3, 3), stride=(1, stride, stride),
                                   padding=(0, 1, 1), bias=False, wrap_x=wrap_x)
         self.bn1 = nn.BatchNorm3d(out_channels)
-        self.depth = nn.Conv3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(stride, 1, 1),
-                               padding=(depth_kernel // 2, 0, 0), bias=False)
+        self.depth = DepthConv3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(stride, 1, 1),
+                                 padding=(depth_kernel // 2, 0, 0), bias=False)
         self.bn2 = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
@@ -230,9 +314,9 @@ class SepConvTranspose3d(nn.Module):
         self.spatial = WrapConvTranspose3d(in_channels, out_channels, (1, 3, 3), stride=(1, 2, 2), padding=(0, 1, 1),
                                            output_padding=(0, 1, 1), bias=False, wrap_x=wrap_x)
         self.bn1 = nn.BatchNorm3d(out_channels) if self.norm_act else None
-        self.depth = nn.ConvTranspose3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(2, 1, 1),
-                                        padding=(depth_kernel // 2, 0, 0), output_padding=(1, 0, 0),
-                                        bias=not self.norm_act)
+        self.depth = DepthConvTranspose3d(out_channels, out_channels, (depth_kernel, 1, 1), stride=(2, 1, 1),
+                                          padding=(depth_kernel // 2, 0, 0), output_padding=(1, 0, 0),
+                                          bias=not self.norm_act)
         self.bn2 = nn.BatchNorm3d(out_channels) if self.norm_act else None
 
     def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
