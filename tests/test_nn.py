@@ -509,6 +509,24 @@ def test_colour_input_and_direct_half_resolution_sweep(frame):
     assert rebuilt.transfer is None and rebuilt.config == direct.config
 
 
+def test_direct_half_resolution_sweep_samples_the_transfer_paths_latitudes(frame):
+    """Issue 24.3: transfer=False swept the (H/2, W/2) grid's own rays, whose rows span the full
+    ±φ_max, while the hourglass, the head and the transfer path take half-resolution row y to be
+    output row 2y (rows drifted from 0 at the top to one output row at the bottom). Both paths
+    now sample the output's pixels (2y, 2x): the same latitudes, longitudes and feature pixels."""
+    rig = frame[0]
+    direct, full = make_net(rig, transfer=False, normals=False), make_net(rig, normals=False)
+    assert direct.sweep.size == (SIZE[0] // 2, SIZE[1] // 2) and full.sweep.size == SIZE
+    rows, full_rows = direct.sweep.rays[:, 0], full.sweep.rays[::2, 0]  # (H/2, 3): one ray per row
+    # latitude = asin(ray_y) (y down): half-resolution row y looks where output row 2y does
+    torch.testing.assert_close(torch.asin(rows[:, 1]), torch.asin(full_rows[:, 1]), rtol=0, atol=1e-15)
+    assert torch.equal(direct.sweep.rays, full.sweep.rays[::2, ::2])
+    a, b = direct.sweep.grid(), full.sweep.grid()[:, :, ::2, ::2]
+    assert torch.equal(a.isnan(), b.isnan()) and a.isfinite().any()
+    ulp = torch.finfo(torch.float32).eps * b.abs().nan_to_num()  # one float32 unit: the same float64 points
+    assert bool(((a - b).abs().nan_to_num() <= ulp).all())
+
+
 def test_omnimvs_variant_defaults(frame):
     """variant="omnimvs" is OmniMVS: ReLU and 3×3×3 blocks, zero padding, no normal head, grey
     input; it runs through the same ops."""

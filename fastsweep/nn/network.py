@@ -16,7 +16,8 @@
 ``/r`` is the reduction against the output ``(D, H, W)``. The spheres of the sweep are every other
 of the D output hypotheses (``q[::2]``), so half-resolution index i sits on output index 2i, as
 columns and voxels do at every level (SPEC §1, "feature maps at stride s"). ``transfer=False``
-sweeps straight at ``(H/2, W/2)`` instead of the full-resolution sweep + transfer convolution.
+sweeps straight at ``(H/2, W/2)`` instead of the full-resolution sweep + transfer convolution, on
+the output's pixels ``(2y, 2x)`` (where the transfer convolution centres its outputs).
 
 Two variants: ``"paper"`` (the default): the 3D blocks are separable (3×3×1 then 1×1×17 along the
 hypotheses, BatchNorm and ELU after each), columns wrap around the seam; ``"omnimvs"``: OmniMVS
@@ -221,8 +222,8 @@ class OmniMVSNet(nn.Module):
             or 3 (colour).
         transfer: True — OmniMVS's sweep at the output's full size ``(H, W)`` on D/2 spheres,
             then the learned 3×3 stride-2 transfer convolution (:class:`TransferConv`); False —
-            the sweep straight at ``(H/2, W/2)`` (4× fewer samples, no full-resolution volume, no
-            transfer weights; a deviation from the paper).
+            the sweep straight at ``(H/2, W/2)``, on the output's pixels ``(2y, 2x)`` (4× fewer
+            samples, no full-resolution volume, no transfer weights; a deviation from the paper).
         wrap_x: columns wrap around the panorama's seam in every convolution over the equirect
             grid (transfer, 3D blocks). None: True for the paper's variant, False for
             ``"omnimvs"`` (OmniMVS zero-pads). The normal head and the resampling always wrap.
@@ -298,9 +299,12 @@ class OmniMVSNet(nn.Module):
                        "phi_max_deg": self.phi_max_deg, "lambda_v": self.lambda_v, "checkpoint": bool(checkpoint)}
 
         q = inverse_depths(D, self.min_depth)  # float64
-        sweep_size = (H, W) if transfer else (H // 2, W // 2)
         self.features = FeatureExtractor(C, self.in_channels)
-        self.sweep = SphericalSweep(rig, q[::2], sweep_size, stride=2, phi_max_deg=self.phi_max_deg)
+        # without the transfer convolution the sweep samples the output's pixels (2y, 2x) directly:
+        # where the stride-2 convolution centres its outputs, and what the hourglass, the head
+        # and the resampling take half-resolution pixel (y, x) to be
+        self.sweep = SphericalSweep(rig, q[::2], (H, W), stride=2, phi_max_deg=self.phi_max_deg,
+                                    output_stride=1 if transfer else 2)
         self.transfer = TransferConv(C, wrap_x=self.wrap_x) if transfer else None
         self.hourglass = Hourglass3d(self.num_cameras * C, C, checkpoint=checkpoint, wrap_x=self.wrap_x,
                                      variant=variant)
@@ -343,7 +347,7 @@ class OmniMVSNet(nn.Module):
         and the Triton kernels (CUDA, or ``FASTSWEEP_BACKEND=triton``) the two are one op,
         :func:`fastsweep.sweep_conv` on the packed rig: the full-resolution volume is never written
         or kept for the backward. On the CPU the reference runs the two steps (the same sum).
-        ``transfer=False``: the sweep straight at ``(H/2, W/2)``.
+        ``transfer=False``: the sweep straight at ``(H/2, W/2)``, on the output's pixels ``(2y, 2x)``.
         """
         fused_op = (self.transfer is not None and self.ops == "fused"
                     and (backend.use_triton(features) or torch.compiler.is_compiling()))

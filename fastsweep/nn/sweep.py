@@ -21,35 +21,45 @@ class SphericalSweep(nn.Module):
     Args:
         rig: the K cameras (:class:`fastsweep.Rig`; OCam or Kannala–Brandt models).
         inverse_depths: ``(N,)`` sphere inverse depths (1/m).
-        size: ``(H, W)`` of the equirect output.
+        size: ``(H, W)`` of the equirect grid (:func:`fastsweep.equirect_rays`).
         stride: total stride s of the feature maps (image pixel u is feature pixel u/s).
+        output_stride: r: sample the grid's pixels ``(r·y, r·x)`` only, a ``(⌈H/r⌉, ⌈W/r⌉)``
+            volume whose point ``(y, x)`` lies on pixel ``(r·y, r·x)`` of the ``(H, W)`` grid,
+            where a stride-r layer over the full-size sweep centres its output (not the
+            ``(H/r, W/r)`` grid's own rays, whose rows span the full ±φ_max).
         phi_max_deg: half-height of the equirect grid.
         out_dtype: the volume's dtype (default the features'; ``torch.bfloat16`` halves what the
             3D network reads).
 
     ``forward(features)``: ``(B, K, C, h, w)`` (or a list of K ``(B, C, h, w)``) ->
-    ``(B, K·C, N, H, W)``. On CUDA the cameras are projected inside the kernel (mode (b): no grid
+    ``(B, K·C, N, ⌈H/r⌉, ⌈W/r⌉)``; ``self.size`` is that volume's ``(⌈H/r⌉, ⌈W/r⌉)``. On CUDA the cameras are projected inside the kernel (mode (b): no grid
     exists); on the CPU the reference samples the float32 :meth:`grid` it builds once per device
     and keeps (not a buffer).
 
     Buffers, all float64 (``.half()`` / ``.to(dtype)`` move them but never cast them: the
     projection needs float64): ``cameras`` ``(K, P)`` (the packed rig,
     :func:`fastsweep.reference.sweep.pack_rig`) and ``inverse_depths`` ``(N,)``, both saved in
-    ``state_dict``; ``rays`` ``(H, W, 3)``, recomputed from ``size`` and ``phi_max_deg``, not saved.
+    ``state_dict``; ``rays`` ``(⌈H/r⌉, ⌈W/r⌉, 3)``, recomputed from ``size``, ``output_stride`` and
+    ``phi_max_deg``, not saved.
     """
 
     def __init__(self, rig: Rig, inverse_depths, size, stride: int = 1, phi_max_deg: float = 45.0,
-                 out_dtype: torch.dtype | None = None):
+                 out_dtype: torch.dtype | None = None, output_stride: int = 1):
         super().__init__()
         probe = torch.empty((1, len(rig) if isinstance(rig, Rig) else 0, 1, 1, 1))
         rig, q, size, stride, phi = checks.sweep_rig_args(probe, rig, inverse_depths, tuple(size), stride,
                                                              phi_max_deg)
+        if not isinstance(output_stride, int) or isinstance(output_stride, bool) or output_stride < 1:
+            raise ValueError(f"output_stride: expected a positive integer, got {output_stride!r}")
+        r = output_stride
         self.rig = rig
-        self.size, self.stride, self.phi_max_deg = size, stride, phi
+        self.size = (-(-size[0] // r), -(-size[1] // r))
+        self.stride, self.phi_max_deg, self.output_stride = stride, phi, r
         self.out_dtype = None if out_dtype is None else checks.sweep_out_dtype(out_dtype, probe)
         self.register_buffer("cameras", pack_rig(rig, stride))
         self.register_buffer("inverse_depths", q.clone())
-        self.register_buffer("rays", equirect_rays(*size, phi, dtype=torch.float64), persistent=False)
+        rays = equirect_rays(*size, phi, dtype=torch.float64)[::r, ::r].contiguous()
+        self.register_buffer("rays", rays, persistent=False)
         self._grid = None  # (key, grid): the CPU reference's grid
 
     def _apply(self, fn, recurse=True):
@@ -93,4 +103,4 @@ class SphericalSweep(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"cameras={len(self.rig)}, num_spheres={self.inverse_depths.numel()}, size={self.size}, "
-                f"stride={self.stride}")
+                f"stride={self.stride}, output_stride={self.output_stride}")
