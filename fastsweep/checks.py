@@ -6,6 +6,8 @@ Each check names the argument and the expected shape, and runs before any kernel
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .dtypes import FLOAT_DTYPES, acc_dtype  # noqa: F401  (re-exported: the ops and references use them from here)
@@ -22,6 +24,31 @@ def check_float(name: str, t, expected: str) -> torch.Tensor:
         raise TypeError(f"{name}: expected a floating tensor (float16/bfloat16/float32/float64) of shape "
                         f"{expected}, got dtype {t.dtype}")
     return t
+
+
+def integer(name: str, value, expected: str = "an integer") -> int:
+    """``value`` as an ``int``: an int or an integral float / NumPy / tensor scalar (32, 32.0);
+    anything else (32.5, nan, "32", True) is refused naming ``name`` instead of truncated."""
+    if not isinstance(value, bool) and not isinstance(value, str):
+        try:
+            f = float(value)
+        except (TypeError, ValueError, RuntimeError):
+            f = None
+        if f is not None and math.isfinite(f) and f == int(f):
+            return int(f)
+    raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+def finite_float(name: str, value, expected: str = "a finite number") -> float:
+    """``value`` as a finite ``float``; NaN, ±inf, bools and non-numbers are refused naming ``name``."""
+    if not isinstance(value, (bool, str)):
+        try:
+            f = float(value)
+        except (TypeError, ValueError, RuntimeError):
+            f = None
+        if f is not None and math.isfinite(f):
+            return f
+    raise ValueError(f"{name}: expected {expected}, got {value!r}")
 
 
 def same_device(**tensors: torch.Tensor) -> None:
@@ -124,7 +151,8 @@ def sweep_rig_args(features: torch.Tensor, rig, inverse_depths, size, stride, ph
                             f"got {type(cam).__name__}; pass grid=fs.sweep_grid(rig, ...) instead")
     q = (inverse_depths if isinstance(inverse_depths, torch.Tensor)
          else torch.as_tensor(inverse_depths, dtype=torch.float64))
-    if q.ndim != 1 or q.shape[0] < 1 or not (q.is_floating_point() or q.dtype in (torch.int32, torch.int64)):
+    # D = 0 is an empty volume, as in the grid mode (size-0 hypothesis axes, README's empty-input rule)
+    if q.ndim != 1 or not (q.is_floating_point() or q.dtype in (torch.int32, torch.int64)):
         raise ValueError(f"inverse_depths: expected a (D,) tensor of inverse depths (1/m), got {_shape(q)} {q.dtype}")
     q = q.to(torch.float64)
     if q.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(torch.isfinite(q).all()):

@@ -573,6 +573,28 @@ def test_bad_inputs(frame):
         make_net(fs.Rig(rig.cameras, rig.poses))
 
 
+def test_non_finite_lambda_v_and_non_integer_sizes_are_refused_by_name(frame):
+    """Issue 24's edges: lambda_v=nan was accepted (every ĉ NaN), a float size or num_indices was
+    truncated (32.5 -> 32, a network of another shape than asked). Integral values of any number
+    type stay accepted."""
+    rig = frame[0]
+    for bad in (math.nan, math.inf, -math.inf, "0.5", None):
+        with pytest.raises(ValueError, match=r"^lambda_v: expected a finite number"):
+            make_net(rig, lambda_v=bad)
+        with pytest.raises(ValueError, match=r"^lambda_v: expected a finite number"):
+            fs.nn.SoftArgmaxConfidence(bad)
+    with pytest.raises(ValueError, match=r"^num_indices: expected a positive multiple of 32, got 32.5"):
+        make_net(rig, num_indices=32.5)
+    for size in ((32.5, 64), (32, 64.25), (32, math.nan), (32,), 32, (True, 64)):
+        with pytest.raises(ValueError, match=r"^size: expected \(H, W\), two integers"):
+            make_net(rig, size=size)
+    with pytest.raises(ValueError, match=r"^base_channels: expected a positive integer, got 2.5"):
+        make_net(rig, base_channels=2.5)
+    net = make_net(rig, size=(np.int64(32), 64.0), num_indices=torch.tensor(32), base_channels=2.0, lambda_v=1)
+    assert net.size == (32, 64) and net.num_indices == 32 and net.base_channels == 2 and net.lambda_v == 1.0
+    assert net.config["size"] == [32, 64] and all(type(v) is int for v in net.config["size"])
+
+
 def test_fused_and_reference_agree(frame):
     """Same weights through the public ops (registered ops, their own backward ops) and through
     fastsweep.reference (plain autograd): outputs and every parameter's gradient within the

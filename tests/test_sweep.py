@@ -420,13 +420,13 @@ def test_zero_size_inputs(axis, mode, backend, monkeypatch):
     rig = synthetic.default_rig(scale=0.05)
     feats = torch.randn(B, 4, C, h, w, requires_grad=True)
     if mode == "rig":
-        if axis in ("D", "H", "W"):  # no spheres or no output pixels: the rig's geometry refuses them
-            name = "inverse_depths" if axis == "D" else "size"
-            with pytest.raises(ValueError, match=name):
-                fs.sweep(feats, rig=rig, inverse_depths=torch.zeros(D, dtype=torch.float64) + 0.1,
-                         size=(H, W), stride=2)
+        if axis in ("H", "W"):  # an equirect grid without a row or a column has no rays: refused by name
+            with pytest.raises(ValueError, match=r"^size: expected \(H, W\), two positive integers"):
+                fs.sweep(feats, rig=rig, inverse_depths=fs.inverse_depths(D, rig.min_depth), size=(H, W), stride=2)
             return
-        S = fs.sweep(feats, rig=rig, inverse_depths=fs.inverse_depths(D, rig.min_depth), size=(H, W), stride=2)
+        # no spheres (issue 24: refused until then, against the empty-input rule): an empty volume
+        q = fs.inverse_depths(max(D, 2), rig.min_depth)[:D]
+        S = fs.sweep(feats, rig=rig, inverse_depths=q, size=(H, W), stride=2)
     else:
         S = fs.sweep(feats, random_grid(4, D, H, W, max(h, 1), max(w, 1)).float())
     assert S.shape == (B, 4 * C, D, H, W) and not S.isnan().any()

@@ -350,6 +350,25 @@ def test_zero_size_inputs(axis, backend, monkeypatch):
         assert not dF.any() and not dW.any()
 
 
+@pytest.mark.parametrize("backend", ["reference", pytest.param("triton", marks=requires_triton)])
+def test_rig_mode_takes_zero_spheres(backend, monkeypatch):
+    """Issue 24's edge: the rig mode refused D = 0 although the grid mode (and the README's
+    empty-input rule) take it: an empty output and zero gradients of the right shapes."""
+    monkeypatch.setenv("FASTSWEEP_BACKEND", backend)
+    rig = synthetic.default_rig(scale=0.05)
+    feats = torch.randn(1, 4, 2, 19, 20, requires_grad=True)
+    weight = torch.randn(3, 2, 3, 3, requires_grad=True)
+    bias = torch.randn(3, requires_grad=True)
+    q = torch.zeros(0, dtype=torch.float64)
+    out = fs.sweep_conv(feats, weight, bias, rig=rig, inverse_depths=q, size=(3, 4), stride=2)
+    assert out.shape == (1, 4 * 3, 0, 2, 2)
+    dF, dW, dB = torch.autograd.grad(out, (feats, weight, bias), torch.ones_like(out))
+    assert dF.shape == feats.shape and dW.shape == weight.shape and dB.shape == bias.shape
+    assert not dF.any() and not dW.any() and not dB.any()
+    module = fs.nn.SphericalSweep(rig, q, (3, 4), stride=2)
+    assert module(feats).shape == (1, 4 * 2, 0, 3, 4)
+
+
 # ---- the registered ops, the eager path, compile -----------------------------------------------
 
 

@@ -264,8 +264,16 @@ class OmniMVSNet(nn.Module):
             raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
         if in_channels not in (1, 3):
             raise ValueError(f"in_channels: expected 1 (grey) or 3 (colour), got {in_channels!r}")
-        H, W = int(size[0]), int(size[1])
-        D, C = int(num_indices), int(base_channels)
+        # whole numbers or a refusal naming the argument: int() would truncate 32.5 to 32
+        try:
+            if not isinstance(size, (tuple, list, torch.Size)) or len(size) != 2:
+                raise ValueError
+            H, W = (checks.integer("size", v) for v in size)
+        except ValueError:
+            raise ValueError(f"size: expected (H, W), two integers (multiples of 32), got {size!r}") from None
+        D = checks.integer("num_indices", num_indices, "a positive multiple of 32")
+        C = checks.integer("base_channels", base_channels, "a positive integer")
+        lambda_v = checks.finite_float("lambda_v", lambda_v, "a finite number (ĉ = σ(λ_v·v̂); the paper: 0.5)")
         if D < 32 or D % 32:
             raise ValueError(f"num_indices: expected a positive multiple of 32 (D/2 spheres, halved four more "
                              f"times by the hourglass), got {num_indices}")
