@@ -11,6 +11,7 @@ import math
 import torch
 
 from .dtypes import FLOAT_DTYPES, acc_dtype  # noqa: F401  (re-exported: the ops and references use them from here)
+from .packed_rig import FEATURE_PIXELS
 
 
 def _shape(t) -> str:
@@ -49,6 +50,24 @@ def finite_float(name: str, value, expected: str = "a finite number") -> float:
         if f is not None and math.isfinite(f):
             return f
     raise ValueError(f"{name}: expected {expected}, got {value!r}")
+
+
+def feature_pixels(value) -> str:
+    """The feature-pixel convention of a sweep (:mod:`fastsweep.geometry`): ``"centre"`` or ``"omnimvs"``."""
+    if not isinstance(value, str) or value not in FEATURE_PIXELS:
+        raise ValueError(f"feature_pixels: expected 'centre' (feature pixel j on image pixel s·j, SPEC §1) or "
+                         f"'omnimvs' (OmniMVS's u·(w_f − 1)/(w − 1)), got {value!r}")
+    return value
+
+
+def grid_feature_pixels(grid, value) -> str:
+    """``feature_pixels`` of a sweep: any convention for the rig mode; a grid holds feature pixels
+    already, so with one only the default is taken (another would be silently ignored)."""
+    feature_pixels(value)
+    if grid is not None and value != "centre":
+        raise ValueError(f"feature_pixels: {value!r} applies to the rig mode (rig=, inverse_depths=, size=); a grid "
+                         "holds feature pixels already: make it with fs.sweep_grid(..., feature_pixels=...)")
+    return value
 
 
 def same_device(**tensors: torch.Tensor) -> None:

@@ -2,7 +2,8 @@
 network against, built from the library's own ops.
 
 1. features: each fisheye image's colour at stride s (a binomial blur, then every s-th pixel, so
-   feature pixel j sits on image pixel s·j as SPEC §1 wants), plus the camera's FoV mask;
+   feature pixel j sits on image pixel s·j as SPEC §1 wants: the sweep's ``feature_pixels="centre"``),
+   plus the camera's FoV mask;
 2. :func:`fastsweep.sweep` onto D spheres around the rig centre;
 3. a matching response from cross-camera agreement (:func:`matching_response`);
 4. :func:`fastsweep.softargmax_confidence` -> inverse-depth index, confidence, entropy, p̂;
@@ -125,7 +126,10 @@ def classical_sweep(rig: Rig, images: torch.Tensor, masks: torch.Tensor, H: int,
     if md is None:
         raise ValueError("min_depth: the rig has none (omnimvs_sweep_min_depth); pass one")
     q = inverse_depths(D, md)
-    grid = sweep_grid(rig, q, H, W, stride=s, phi_max_deg=phi_max_deg, device=device)
+    # its features are every s-th pixel of the blurred image, feature pixel j on image pixel s·j:
+    # SPEC §1's pixel centres (OmniMVS's normalisation, for networks trained with it, would put
+    # these samples up to half a feature pixel off)
+    grid = sweep_grid(rig, q, H, W, stride=s, phi_max_deg=phi_max_deg, device=device, feature_pixels="centre")
     step(STEPS[0])
     S = sweep(feats, grid)
     step(STEPS[1])

@@ -9,6 +9,17 @@ Row 0 looks up (−φ_max), column W/2 along +z; column W is column 0 again (360
 
 Inverse-depth hypotheses ``q_i = q_min + i·(q_max − q_min)/(N−1)`` with ``q_min = 1/max_depth``
 (0 by default: index 0 is the sphere at infinity) and ``q_max = 1/min_depth``.
+
+Feature pixels of a stride-s map, two conventions (``feature_pixels=``):
+
+* ``"centre"`` (SPEC §1, the default): feature pixel j is centred on image pixel s·j, so image
+  pixel u is feature pixel u/s.
+* ``"omnimvs"``: what OmniMVS's code samples (hyu-cvlab/omnimvs-pytorch: ``pixelToGrid``
+  normalises by the full image, ``2u/(w−1) − 1``, and ``grid_sample(align_corners=True)`` reads
+  that on the stride-2 map): image pixel u is feature pixel ``u·(w_f − 1)/(w − 1)``, with
+  ``w_f = ⌈w/s⌉``, up to half a feature pixel from u/s at the far edge; and a point with a
+  negative image coordinate reads zero (OmniMVS sets ``p < 0`` to −1e5). Networks trained that
+  way (OmniMVS's released weights) need it to run as they were trained.
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ import torch
 
 from . import checks
 from .cameras import Rig
+from .packed_rig import FEATURE_PIXELS
 
 __all__ = [
     "equirect_rays",
@@ -28,6 +40,8 @@ __all__ = [
     "index_to_depth",
     "depth_to_index",
     "sweep_grid",
+    "feature_pixel_divisors",
+    "image_to_feature_pixels",
     "index_to_points",
     "normals_from_index",
     "normals_from_index_plane_fit",
@@ -92,8 +106,42 @@ def depth_to_index(depth: torch.Tensor, num_indices: int, min_depth: float,
     return inverse_depth_to_index(1.0 / depth, num_indices, min_depth, max_depth)
 
 
+def feature_pixel_divisors(image_size, stride: int, feature_pixels: str = "centre") -> tuple[float, float]:
+    """``(d_u, d_v)``: image pixel ``(u, v)`` of an ``image_size = (h, w)`` camera is feature
+    pixel ``(u/d_u, v/d_v)`` of its stride-s feature map.
+
+    ``"centre"``: ``(s, s)``. ``"omnimvs"``: ``((w − 1)/(w_f − 1), (h − 1)/(h_f − 1))``, with
+    ``(h_f, w_f) = (⌈h/s⌉, ⌈w/s⌉)`` the map a same-padded stride-s network gives (OmniMVS's 5×5
+    stride-2 convolution padded by 2 gives ⌈w/2⌉); ``inf`` along an axis where that map is one
+    pixel (every sample at 0, as ``align_corners=True`` reads a map of one pixel). Odd sizes give
+    exactly s: there the two conventions agree.
+    """
+    checks.feature_pixels(feature_pixels)
+    if feature_pixels == "centre":
+        return float(stride), float(stride)
+
+    def divisor(n: int) -> float:
+        nf = -(-int(n) // int(stride))
+        return (int(n) - 1) / (nf - 1) if nf > 1 else math.inf
+
+    h, w = image_size
+    return divisor(w), divisor(h)
+
+
+def image_to_feature_pixels(uv: torch.Tensor, divisors, feature_pixels: str = "centre") -> torch.Tensor:
+    """Image pixels ``uv (..., 2)`` (float64, NaN = invalid) -> feature pixels, same shape:
+    ``(u/d_u, v/d_v)`` (:func:`feature_pixel_divisors`); ``"omnimvs"`` also makes a point with a
+    negative image coordinate NaN (it reads zero there). The divisions are the ones the sweep
+    kernels make, in the same order: both modes of the sweep sample the same points."""
+    out = uv / torch.tensor([float(divisors[0]), float(divisors[1])], dtype=uv.dtype, device=uv.device)
+    if checks.feature_pixels(feature_pixels) == "omnimvs":
+        out = torch.where((uv < 0).any(-1, keepdim=True), torch.full_like(out, math.nan), out)
+    return out
+
+
 def sweep_grid(rig: Rig, inverse_depths: torch.Tensor, H: int, W: int, stride: int = 1,
-               phi_max_deg: float = 45.0, dtype=torch.float32, device=None) -> torch.Tensor:
+               phi_max_deg: float = 45.0, dtype=torch.float32, device=None,
+               feature_pixels: str = "centre") -> torch.Tensor:
     """Feature-pixel coordinates of every camera, hypothesis and output pixel.
 
     Args:
@@ -101,7 +149,10 @@ def sweep_grid(rig: Rig, inverse_depths: torch.Tensor, H: int, W: int, stride: i
         inverse_depths: ``(N,)`` sphere inverse depths in 1/m (0 = the sphere at infinity).
         H, W: output equirect size.
         stride: total stride s of the feature maps: image pixel ``(u, v)`` is feature pixel
-            ``(u/s, v/s)`` (SPEC §1; not the half-pixel-off normalisation of older code).
+            ``(u/s, v/s)`` (SPEC §1) with ``feature_pixels="centre"``.
+        feature_pixels: ``"centre"`` (SPEC §1) or ``"omnimvs"`` (OmniMVS's normalisation, for
+            networks trained with it: ``u·(w_f − 1)/(w − 1)``, negative image coordinates read
+            zero); see the module docstring and :func:`feature_pixel_divisors`.
 
     Returns:
         ``(K, N, H, W, 2)`` ``(u, v)`` feature pixels in ``dtype``, NaN where the ray lies outside
@@ -114,6 +165,7 @@ def sweep_grid(rig: Rig, inverse_depths: torch.Tensor, H: int, W: int, stride: i
         raise TypeError(f"rig: expected a fastsweep.Rig, got {type(rig).__name__}")
     if stride < 1:
         raise ValueError(f"stride: expected a positive integer, got {stride}")
+    checks.feature_pixels(feature_pixels)
     q = torch.as_tensor(inverse_depths, dtype=torch.float64)
     if q.ndim != 1:
         raise ValueError(f"inverse_depths: expected shape (N,), got {tuple(q.shape)}")
@@ -125,7 +177,8 @@ def sweep_grid(rig: Rig, inverse_depths: torch.Tensor, H: int, W: int, stride: i
         R, t = rig.rotations[k].to(device), rig.translations[k].to(device)
         dirs = rays[None] - q[:, None, None, None] * t  # (N, H, W, 3), rig frame
         uv = cam.project(dirs @ R)  # R_kᵀ·dirs, row vectors
-        out.append(uv / stride)
+        divisors = feature_pixel_divisors(cam.image_size, stride, feature_pixels)
+        out.append(image_to_feature_pixels(uv, divisors, feature_pixels))
     return torch.stack(out).to(dtype)
 
 

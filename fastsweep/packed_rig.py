@@ -3,10 +3,16 @@ reference and the kernels alike; :func:`fastsweep.reference.sweep.pack_rig` writ
 imports nothing, so the argument checks, the reference and the kernels can all share it."""
 
 # Columns of a row:
-MODEL, RVEC, T, R, MAX_FOV, THETA_MAX, STRIDE, IMAGE_SIZE, INTRINSICS, NCOEF, COEF = (
-    0, 1, 4, 7, 16, 17, 18, 19, 21, 26, 27)
+MODEL, RVEC, T, R, MAX_FOV, THETA_MAX, STRIDE, IMAGE_SIZE, PIXELS, DIVISORS, INTRINSICS, NCOEF, COEF = (
+    0, 1, 4, 7, 16, 17, 18, 19, 21, 22, 24, 29, 30)
 OCAM, KANNALA_BRANDT = 0, 1
+# PIXELS: the feature-pixel convention, FEATURE_PIXELS.index(name); DIVISORS, two values (d_u, d_v):
+# image pixel (u, v) is feature pixel (u/d_u, v/d_v) (fastsweep.geometry.feature_pixel_divisors).
 # INTRINSICS, five values: OCam (c, d, e, row_c, col_c); Kannala–Brandt (fx, fy, cx, cy, alpha).
 # COEF: the projection polynomial ascending, zero-padded to the rig's longest: OCam's inv_poly
 # a_0..a_n (ρ(θ)); Kannala–Brandt's θ_d(θ) = [0, 1, 0, k1, 0, k2, 0, k3, 0, k4]. Horner over
 # zero-padded leading coefficients gives bit-for-bit the unpadded value.
+FEATURE_PIXELS = ("centre", "omnimvs")
+# The layout before PIXELS and DIVISORS existed (fastsweep <= 0.1.0 checkpoints hold it): the same
+# columns up to IMAGE_SIZE, then INTRINSICS at 21; SphericalSweep upgrades such a saved rig on load.
+OLD_INTRINSICS = 21

@@ -45,7 +45,7 @@ import triton.language as tl
 
 from fastsweep import checks
 from fastsweep.kernels.tuning import INTERPRET, Tuned
-from fastsweep.reference.sweep import COEF, INTRINSICS, MODEL, STRIDE, THETA_MAX, R, T
+from fastsweep.reference.sweep import COEF, DIVISORS, INTRINSICS, MODEL, PIXELS, THETA_MAX, R, T
 
 #: the backward used outside deterministic mode: "atomic" or "gather" (the GPU check times both)
 FAST_BACKWARD = "atomic"
@@ -53,7 +53,7 @@ FAST_BACKWARD = "atomic"
 #: copy when the features are float32), "channels_last" or "contiguous" (then copied into it)
 ACC_LAYOUT = "features"
 
-assert (MODEL, T, R, THETA_MAX, STRIDE, INTRINSICS, COEF) == (0, 4, 7, 17, 18, 21, 27), \
+assert (MODEL, T, R, THETA_MAX, PIXELS, DIVISORS, INTRINSICS, COEF) == (0, 4, 7, 17, 21, 22, 24, 30), \
     "_project reads the packed rig's columns (reference/sweep.py) by these numbers: update it"
 
 
@@ -126,17 +126,17 @@ def _project(CAM, q, rx, ry, rz, NCOEF: tl.constexpr):
     r = tl.sqrt(X * X + Y * Y)  # float64: sqrt.rn.f64 (the fast path is float32's)
     on_axis = r == 0.0
     safe_r = tl.where(on_axis, 1.0, r)
-    p0 = tl.load(CAM + 21)
-    p1 = tl.load(CAM + 22)
-    p2 = tl.load(CAM + 23)
-    p3 = tl.load(CAM + 24)
-    p4 = tl.load(CAM + 25)
+    p0 = tl.load(CAM + 24)
+    p1 = tl.load(CAM + 25)
+    p2 = tl.load(CAM + 26)
+    p3 = tl.load(CAM + 27)
+    p4 = tl.load(CAM + 28)
     if tl.load(CAM + 0) == 0.0:
         # OCam (SPEC §1): θ = atan2(−Z, r) (r ≥ 0), ρ = Σ a_i θ^i, x = Y/r·ρ, y = X/r·ρ,
         # row = c·x + d·y + row_c, col = e·x + y + col_c
         t = _atan_f64(-Z / safe_r)
         theta = tl.where(on_axis, tl.where(Z > 0.0, -half_pi, tl.where(Z < 0.0, half_pi, 0.0)), t)
-        scale = tl.where(on_axis, 0.0, _horner(CAM + 27, theta, NCOEF) / safe_r)
+        scale = tl.where(on_axis, 0.0, _horner(CAM + 30, theta, NCOEF) / safe_r)
         xo = Y * scale
         yo = X * scale
         row = p0 * xo + p1 * yo + p3
@@ -148,16 +148,19 @@ def _project(CAM, q, rx, ry, rz, NCOEF: tl.constexpr):
         pi = tl.full([], 3.14159265358979311600e+00, tl.float64)
         pi_lo = tl.full([], 1.22464679914735317720e-16, tl.float64)
         theta = tl.where(Z > 0.0, a, tl.where(Z < 0.0, pi - (a - pi_lo), tl.where(r > 0.0, half_pi, 0.0)))
-        scale = tl.where(on_axis, 0.0, _horner(CAM + 27, theta, NCOEF) / safe_r)
+        scale = tl.where(on_axis, 0.0, _horner(CAM + 30, theta, NCOEF) / safe_r)
         xd = X * scale
         yd = Y * scale
         col = p0 * (xd + p4 * yd) + p2
         row = p1 * yd + p3
     finite = (tl.abs(X) < float("inf")) & (tl.abs(Y) < float("inf")) & (tl.abs(Z) < float("inf"))
     invalid = (theta > tl.load(CAM + 17)) | (on_axis & (Z <= 0.0)) | ~finite
-    stride = tl.load(CAM + 18)
-    u = tl.where(invalid, float("nan"), (col / stride).to(tl.float32))
-    v = tl.where(invalid, float("nan"), (row / stride).to(tl.float32))
+    # feature pixels (fastsweep.geometry.image_to_feature_pixels): the packed divisors, the stride
+    # for "centre"; "omnimvs" (code 1) also drops points with a negative image coordinate
+    if tl.load(CAM + 21) != 0.0:
+        invalid = invalid | (col < 0.0) | (row < 0.0)
+    u = tl.where(invalid, float("nan"), (col / tl.load(CAM + 22)).to(tl.float32))
+    v = tl.where(invalid, float("nan"), (row / tl.load(CAM + 23)).to(tl.float32))
     return u, v
 
 

@@ -88,35 +88,39 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
 
 
 def sweep(features, grid=None, *, rig=None, inverse_depths=None, size=None, stride: int = 1,
-          phi_max_deg: float = 45.0, out_dtype=None) -> torch.Tensor:
+          phi_max_deg: float = 45.0, out_dtype=None, feature_pixels: str = "centre") -> torch.Tensor:
     """Reference of :func:`fastsweep.sweep` (same signature): differentiable through plain ops.
 
     Args:
         features: ``(B, K, C, h, w)`` or a list of K ``(B, C, h, w)``.
         grid: ``(K, D, H, W, 2)`` or ``(B, K, D, H, W, 2)`` feature-pixel ``(u, v)``, NaN = invalid;
-            or instead ``rig``, ``inverse_depths (D,)``, ``size=(H, W)``, ``stride``, ``phi_max_deg``.
+            or instead ``rig``, ``inverse_depths (D,)``, ``size=(H, W)``, ``stride``, ``phi_max_deg``
+            and ``feature_pixels`` (``"centre"`` or ``"omnimvs"``, :mod:`fastsweep.geometry`).
         out_dtype: the volume's dtype (default the features').
 
     Returns:
         ``(B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels.
     """
-    F, grid, out_dtype = sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype)
+    F, grid, out_dtype = sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype,
+                                      feature_pixels)
     return sweep_forward(F, grid, out_dtype)
 
 
-def sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype):
+def sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype,
+                 feature_pixels: str = "centre"):
     """The public arguments of the sweep's references, checked: ``(features (B, K, C, h, w),
     grid (G, K, D, H, W, 2), out_dtype)``; mode (b)'s rig becomes the grid :func:`fastsweep.sweep_grid`
-    computes (float64, rounded to float32)."""
+    computes (float64, rounded to float32; kept in float64 for float64 features)."""
     F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
+    checks.grid_feature_pixels(grid, feature_pixels)
     if grid is None:
         rig, q, (H, W), stride, phi_max_deg = checks.sweep_rig_args(F, rig, inverse_depths, size, stride,
                                                                         phi_max_deg)
         from fastsweep.geometry import sweep_grid
 
-        grid = sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi_max_deg, dtype=torch.float32,
-                          device=F.device)
+        grid = sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi_max_deg, dtype=checks.acc_dtype(F),
+                          device=F.device, feature_pixels=feature_pixels)
     elif rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
     F, grid = checks.sweep_args(F, grid)
@@ -126,16 +130,21 @@ def sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg,
 # ---- mode (b): the rig as one float64 row per camera -------------------------------------------
 # the columns (fastsweep.packed_rig; the kernels read the same ones)
 from fastsweep.packed_rig import (  # noqa: E402,F401
-    COEF, IMAGE_SIZE, INTRINSICS, KANNALA_BRANDT, MAX_FOV, MODEL, NCOEF, OCAM, RVEC, STRIDE, THETA_MAX, R, T)
+    COEF, DIVISORS, FEATURE_PIXELS, IMAGE_SIZE, INTRINSICS, KANNALA_BRANDT, MAX_FOV, MODEL, NCOEF, OCAM, PIXELS, RVEC,
+    STRIDE, THETA_MAX, R, T)
 
 
-def pack_rig(rig, stride: int = 1) -> torch.Tensor:
+def pack_rig(rig, stride: int = 1, feature_pixels: str = "centre") -> torch.Tensor:
     """A :class:`fastsweep.Rig` of OCam / Kannala–Brandt cameras -> ``(K, COEF + n)`` float64 (CPU).
 
     ``R`` is the rig's own camera-to-rig rotation (row-major), so projecting from the packed rows
-    repeats :func:`fastsweep.sweep_grid`'s arithmetic.
+    repeats :func:`fastsweep.sweep_grid`'s arithmetic. ``feature_pixels`` (``"centre"`` or
+    ``"omnimvs"``, :mod:`fastsweep.geometry`) is stored with its divisors.
     """
     from fastsweep.cameras import KannalaBrandtModel, OCamModel
+    from fastsweep.geometry import feature_pixel_divisors
+
+    checks.feature_pixels(feature_pixels)
 
     n = max(int(_coefficients(cam).numel()) for cam in rig.cameras)
     rows = torch.zeros(len(rig), COEF + n, dtype=torch.float64)
@@ -158,6 +167,9 @@ def pack_rig(rig, stride: int = 1) -> torch.Tensor:
         row[THETA_MAX] = cam.theta_max
         row[STRIDE] = stride
         row[IMAGE_SIZE:IMAGE_SIZE + 2] = torch.tensor(cam.image_size, dtype=torch.float64)
+        row[PIXELS] = FEATURE_PIXELS.index(feature_pixels)
+        row[DIVISORS:DIVISORS + 2] = torch.tensor(feature_pixel_divisors(cam.image_size, stride, feature_pixels),
+                                                  dtype=torch.float64)
         coef = _coefficients(cam)
         row[NCOEF] = coef.numel()
         row[COEF:COEF + coef.numel()] = coef
@@ -170,7 +182,8 @@ def _coefficients(cam) -> torch.Tensor:
 
 def unpack_rig(cameras: torch.Tensor):
     """Inverse of :func:`pack_rig`: ``(Rig, stride)`` with the same projection, poses and
-    rotations (bit for bit: the rotations are recomputed from the same Rodrigues vectors).
+    rotations (bit for bit: the rotations are recomputed from the same Rodrigues vectors);
+    :func:`packed_feature_pixels` gives the convention.
 
     The OCam cameras come back without their direct polynomial (projection does not use it).
     """
@@ -194,26 +207,42 @@ def unpack_rig(cameras: torch.Tensor):
     return Rig(cams, poses), strides.pop()
 
 
-def grid_from_packed(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: torch.Tensor) -> torch.Tensor:
-    """The grid that mode (b) samples: ``(K, N, H, W, 2)`` float32 on ``rays``' device.
+def packed_feature_pixels(cameras: torch.Tensor) -> str:
+    """The feature-pixel convention a packed rig was made with (``"centre"`` or ``"omnimvs"``)."""
+    codes = {int(c) for c in cameras[:, PIXELS].tolist()}
+    if len(codes) != 1 or not codes <= set(range(len(FEATURE_PIXELS))):
+        raise ValueError(f"cameras: expected one feature-pixel convention code in column {PIXELS}, got {sorted(codes)}")
+    return FEATURE_PIXELS[codes.pop()]
+
+
+def grid_from_packed(cameras: torch.Tensor, inverse_depths: torch.Tensor, rays: torch.Tensor,
+                     dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The grid that mode (b) samples: ``(K, N, H, W, 2)`` in ``dtype`` on ``rays``' device.
 
     Args:
         cameras: ``(K, COEF + n)`` float64 from :func:`pack_rig`.
         inverse_depths: ``(N,)`` float64, 1/m.
         rays: ``(H, W, 3)`` float64 unit rays of the output grid (:func:`fastsweep.equirect_rays`).
+        dtype: float32 (what the float32/float16/bfloat16 paths sample) or float64 (what float64
+            features sample: the sweep is float64 throughout for them).
 
     Equal to :func:`fastsweep.sweep_grid` of the packed rig: the camera's own ``project`` on
-    ``R_kᵀ(r − q·t_k)`` in float64, divided by the stride, rounded to float32.
+    ``R_kᵀ(r − q·t_k)`` in float64, divided by the packed divisors (the stride, or OmniMVS's
+    normalisation), rounded to ``dtype``.
     """
-    rig, stride = unpack_rig(cameras)
+    from fastsweep.geometry import image_to_feature_pixels
+
+    rig, _ = unpack_rig(cameras)
+    convention = packed_feature_pixels(cameras)
+    divisors = cameras.detach().to("cpu", torch.float64)[:, DIVISORS:DIVISORS + 2].tolist()
     q = inverse_depths.to(rays.device, torch.float64)
     out = []
     for k, cam in enumerate(rig.cameras):
         R, t = rig.rotations[k].to(rays.device), rig.translations[k].to(rays.device)
         dirs = rays[None] - q[:, None, None, None] * t
-        out.append(cam.project(dirs @ R) / stride)
-    return torch.stack(out).to(torch.float32)
+        out.append(image_to_feature_pixels(cam.project(dirs @ R), divisors[k], convention))
+    return torch.stack(out).to(dtype)
 
 
 __all__ = ["bilinear_taps", "sweep_forward", "sweep_backward", "sweep", "sweep_inputs", "pack_rig", "unpack_rig",
-           "grid_from_packed"]
+           "packed_feature_pixels", "grid_from_packed"]

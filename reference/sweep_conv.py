@@ -104,7 +104,8 @@ def sweep_conv_backward(grad: torch.Tensor, features: torch.Tensor, grid: torch.
 
 
 def sweep_conv(features, weight: torch.Tensor, bias=None, *, grid=None, rig=None, inverse_depths=None, size=None,
-               stride: int = 1, phi_max_deg: float = 45.0, wrap_x: bool = True, out_dtype=None) -> torch.Tensor:
+               stride: int = 1, phi_max_deg: float = 45.0, wrap_x: bool = True, out_dtype=None,
+               feature_pixels: str = "centre") -> torch.Tensor:
     """Reference of :func:`fastsweep.sweep_conv` (same signature): differentiable through plain ops.
 
     Args:
@@ -112,22 +113,25 @@ def sweep_conv(features, weight: torch.Tensor, bias=None, *, grid=None, rig=None
         weight, bias: ``(C_out, C, 3, 3)`` and ``(C_out,)`` or None, the transfer convolution.
         grid: ``(K, D, H, W, 2)`` or ``(B, K, D, H, W, 2)`` feature-pixel ``(u, v)`` at the full
             output resolution, NaN = invalid; or instead ``rig``, ``inverse_depths (D,)``,
-            ``size=(H, W)`` (full resolution), ``stride``, ``phi_max_deg``.
+            ``size=(H, W)`` (full resolution), ``stride``, ``phi_max_deg`` and ``feature_pixels``
+            (``"centre"`` or ``"omnimvs"``, :mod:`fastsweep.geometry`).
         wrap_x: columns wrap around the seam (default); False pads them with zeros (OmniMVS).
         out_dtype: the output's dtype (default the features').
 
     Returns:
         ``(B, K·C_out, D, ⌈H/2⌉, ⌈W/2⌉)``, camera-major channels.
     """
-    F, grid, out_dtype = sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype)
+    F, grid, out_dtype = sweep_inputs(features, grid, rig, inverse_depths, size, stride, phi_max_deg, out_dtype,
+                                      feature_pixels)
     checks.sweep_conv_weight(weight, bias, F)
     return sweep_conv_forward(F, grid, weight, bias, bool(wrap_x), out_dtype)
 
 
-def packed_grid(geom: tuple) -> torch.Tensor:
+def packed_grid(geom: tuple, dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """The ``(G, K, D, H, W, 2)`` grid of ``geom``: ``(grid,)`` in mode (a), the packed rig
-    ``(cameras, inverse_depths, rays)`` in mode (b) (:func:`fastsweep.reference.sweep.grid_from_packed`)."""
-    return geom[0] if len(geom) == 1 else grid_from_packed(*geom)[None]
+    ``(cameras, inverse_depths, rays)`` in mode (b) (:func:`fastsweep.reference.sweep.grid_from_packed`,
+    its coordinates in ``dtype``: float64 for float64 features)."""
+    return geom[0] if len(geom) == 1 else grid_from_packed(*geom, dtype=dtype)[None]
 
 
 __all__ = ["output_size", "sweep_conv_forward", "sweep_conv_backward", "sweep_conv", "packed_grid"]

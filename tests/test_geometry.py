@@ -4,6 +4,7 @@ import pytest
 import torch
 
 import fastsweep as fs
+from fastsweep.geometry import feature_pixel_divisors, image_to_feature_pixels
 from conftest import sample_config
 
 
@@ -66,6 +67,36 @@ def test_sweep_grid_stride_convention():
     g4 = fs.sweep_grid(rig, q, 5, 12, stride=4, dtype=torch.float64)
     # image pixel (u, v) is feature pixel (u/s, v/s): no half-pixel shift
     assert torch.allclose(g4 * 4, g1, equal_nan=True)
+
+
+@pytest.mark.parametrize("stride", [2, 4])
+def test_sweep_grid_omnimvs_feature_pixels(stride):
+    """Issue 26: OmniMVS maps image pixel u to feature pixel u·(w_f − 1)/(w − 1), w_f = ⌈w/s⌉ (its
+    grid 2u/(w − 1) − 1 read by grid_sample(align_corners=True) on the stride-s map), and a
+    negative image coordinate reads zero; the image's first and last pixels land on the map's.
+    At odd sizes (w − 1 = s·(w_f − 1)) it is the centre convention."""
+    rig = fs.Rig.from_omnimvs_config(sample_config("sunny_single"))  # 768×800
+    q = fs.inverse_depths(3, rig.min_depth)
+    image = fs.sweep_grid(rig, q, 5, 12, dtype=torch.float64)
+    omni = fs.sweep_grid(rig, q, 5, 12, stride=stride, dtype=torch.float64, feature_pixels="omnimvs")
+    h, w = 768, 800
+    hf, wf = -(-h // stride), -(-w // stride)
+    assert feature_pixel_divisors((h, w), stride, "omnimvs") == ((w - 1) / (wf - 1), (h - 1) / (hf - 1))
+    assert feature_pixel_divisors((h, w), stride) == (stride, stride)
+    want = image * torch.tensor([(wf - 1) / (w - 1), (hf - 1) / (h - 1)], dtype=torch.float64)
+    torch.testing.assert_close(omni, want, rtol=1e-15, atol=1e-12, equal_nan=True)
+    edges = torch.tensor([[0.0, 0.0], [w - 1.0, h - 1.0]], dtype=torch.float64)
+    torch.testing.assert_close(image_to_feature_pixels(edges, feature_pixel_divisors((h, w), stride, "omnimvs"),
+                                                       "omnimvs"),
+                               torch.tensor([[0.0, 0.0], [wf - 1.0, hf - 1.0]], dtype=torch.float64), rtol=1e-15, atol=0)
+    centre = fs.sweep_grid(rig, q, 5, 12, stride=stride, dtype=torch.float64)
+    assert (omni - centre).abs().nan_to_num().max() > 0.2  # up to half a feature pixel at the far edge
+    negative = torch.tensor([[-0.25, 10.0], [10.0, -1e-9], [3.0, 4.0]], dtype=torch.float64)
+    out = image_to_feature_pixels(negative, (2.5, 2.5), "omnimvs")
+    assert out[:2].isnan().all() and out[2].tolist() == [1.2, 1.6]
+    assert image_to_feature_pixels(negative, (2.5, 2.5), "centre")[:2].isfinite().all()
+    assert feature_pixel_divisors((767, 799), 2, "omnimvs") == (2.0, 2.0)  # odd sizes: u/2 exactly
+    assert feature_pixel_divisors((3, 2), 2, "omnimvs") == (math.inf, 2.0)  # a one-pixel-wide map: all at 0
 
 
 def test_normals_from_index_plane():

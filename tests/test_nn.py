@@ -7,6 +7,7 @@ list of names and shapes and a functional forward) — at a tiny size that keeps
 import io
 import math
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -15,7 +16,7 @@ import torch.nn.functional as F
 import fastsweep as fs
 import fastsweep.nn.network as network_module
 import fastsweep.nn.resample as resample_module
-from conftest import tolerance_check
+from conftest import sample_config, tolerance_check
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model, save_checkpoint
 from fastsweep.models import convert_omnimvs, omnimvs_config
@@ -116,24 +117,28 @@ def official_state_dict(C, in_channels=1, seed=0, dtype=torch.float32):
     return sd
 
 
-def _layer(sd, name, x, conv, bn=True, relu=True, residual=None, **kw):
+def _layer(sd, name, x, conv, bn=True, relu=True, residual=None, train=False, **kw):
     y = conv(x, sd[f"{name}.conv.weight"], sd[f"{name}.conv.bias"], **kw)
     if bn:
+        # training: the batch's statistics, and nn.BatchNorm's update of sd's running statistics
+        # (momentum 0.1, in place) and of its counter
         y = F.batch_norm(y, sd[f"{name}.bn.running_mean"], sd[f"{name}.bn.running_var"], sd[f"{name}.bn.weight"],
-                         sd[f"{name}.bn.bias"], training=False, eps=1e-5)
+                         sd[f"{name}.bn.bias"], training=train, momentum=0.1, eps=1e-5)
+        if train:
+            sd[f"{name}.bn.num_batches_tracked"] += 1
     if residual is not None:
         y = y + residual
     return F.relu(y) if relu else y
 
 
-def official_features(sd, im):
+def official_features(sd, im, train=False):
     """FeatureLayers.forward: layer 0, then pairs (i, i+1) with the pair's input as residual of i+1."""
     L = "feature_layers.layers."
-    x = _layer(sd, L + "0", im, F.conv2d, stride=2, padding=2)
+    x = _layer(sd, L + "0", im, F.conv2d, train=train, stride=2, padding=2)
     for i in range(1, 17, 2):
         d = 1 if i < 11 else 2 + (i - 11) // 2
-        y = _layer(sd, L + str(i), x, F.conv2d, padding=d, dilation=d)
-        x = _layer(sd, L + str(i + 1), y, F.conv2d, residual=x, padding=d, dilation=d)
+        y = _layer(sd, L + str(i), x, F.conv2d, train=train, padding=d, dilation=d)
+        x = _layer(sd, L + str(i + 1), y, F.conv2d, residual=x, train=train, padding=d, dilation=d)
     return _layer(sd, L + "17", x, F.conv2d, bn=False, relu=False, padding=1)
 
 
@@ -145,18 +150,18 @@ def official_transfer(sd, S, K):
     return torch.cat(per_cam, 1).permute(1, 0, 2, 3)[None]
 
 
-def official_costs(sd, feats):
+def official_costs(sd, feats, train=False):
     """CostCompute.forward."""
     P = "cost_computes."
 
     def conv(i, x, stride=1, residual=None):
-        return _layer(sd, f"{P}convs.{i}", x, F.conv3d, stride=stride, padding=1, residual=residual)
+        return _layer(sd, f"{P}convs.{i}", x, F.conv3d, stride=stride, padding=1, residual=residual, train=train)
 
     def deconv(i, x, residual=None, last=False):
         return _layer(sd, f"{P}deconv{i}", x, F.conv_transpose3d, bn=not last, relu=not last, residual=residual,
-                      stride=2, padding=1, output_padding=1)
+                      train=train, stride=2, padding=1, output_padding=1)
 
-    c = conv(0, _layer(sd, P + "fusion", feats, F.conv3d, padding=1))
+    c = conv(0, _layer(sd, P + "fusion", feats, F.conv3d, padding=1, train=train))
     skips = []
     for k in range(5):
         if k:
@@ -166,6 +171,94 @@ def official_costs(sd, feats):
     for i, s in zip(range(1, 5), reversed(skips[:4])):
         u = deconv(i, u, residual=s)
     return deconv(5, u, last=True)
+
+
+# ---- OmniMVS's whole pipeline, restated from its formulas (issue 26) ---------------------------
+# dataset.py (makeSphericalRays, buildLookupTable, loadImages), utils/ocam.py (rayToPixel,
+# pixelToRay, makeInvisibleMask), utils/image.py (rgb2gray, normalizeImage, pixelToGrid),
+# module/network.py (OmniMVSNet.forward): facts of the GPL code, written out here in float64.
+
+EPS = float(np.finfo(np.float64).eps)  # utils/common.py: sys.float_info.epsilon
+
+
+def official_ray_to_pixel(cam, P):
+    """OcamModel.rayToPixel: camera-frame points ``P (3, n)`` -> ``(col, row)`` ``(2, n)``, −1
+    where θ from the optical axis passes max_fov/2."""
+    norm = torch.sqrt(P[0] ** 2 + P[1] ** 2) + EPS
+    theta = torch.atan2(-P[2], norm)
+    rho = sum(a * theta ** i for i, a in enumerate(cam.inv_poly.tolist()))  # np.polyval of the reversed list
+    theta = theta + math.pi / 2
+    x, y = P[1] / norm * rho, P[0] / norm * rho
+    (xc, yc), (c, d, e) = cam.center, cam.affine
+    out = torch.stack([x * e + y + yc, x * c + y * d + xc])
+    return torch.where(theta > math.radians(cam.max_fov) / 2, torch.full_like(out, -1.0), out)
+
+
+def official_invalid_mask(cam):
+    """OcamModel.makeInvisibleMask (what dbhelper writes when a camera has no mask file): each
+    pixel through pixelToRay (the direct polynomial), invalid where θ = atan2(ρ, −z) > max_fov/2."""
+    h, w = cam.image_size
+    rows, cols = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
+                                indexing="ij")
+    (xc, yc), (c, d, e) = cam.center, cam.affine
+    x, y = rows - xc, cols - yc
+    invdet = 1.0 / (c - d * e)
+    px, py = invdet * (x - d * y), invdet * (-e * x + c * y)
+    rho = torch.sqrt(px ** 2 + py ** 2)
+    z = sum(p * rho ** i for i, p in enumerate(cam.poly.tolist()))
+    return torch.atan2(rho, -z) > math.radians(cam.max_fov) / 2
+
+
+def official_grids(rig, H, W, D, phi_deg=45.0):
+    """Dataset.buildLookupTable: per camera ``(D/2, H, W, 2)`` normalised grids on spheres
+    invdepths[2d] (``np.arange(EPS, 1/min_depth + step, step)``: max_depth is 1/EPS), points
+    ``depth·rays`` taken to the camera by the inverse pose, ``p[p < 0] = −1e5``, pixelToGrid."""
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64),
+                            indexing="ij")
+    lon = (xs - W / 2.0) / (W / 2.0) * math.pi + math.pi / 2
+    lat = (ys - (H - 1) / 2.0) / ((H - 1) / 2.0) * math.radians(phi_deg)
+    rays = torch.stack([-torch.cos(lat) * torch.cos(lon), torch.sin(lat), torch.cos(lat) * torch.sin(lon)]).reshape(3, -1)
+    step = (1.0 / rig.min_depth - EPS) / (D - 1)
+    grids = []
+    for k, cam in enumerate(rig.cameras):
+        pose = rig.poses[k].tolist()
+        R = torch.from_numpy(cv2.Rodrigues(np.array(pose[:3]))[0])
+        t = torch.tensor(pose[3:], dtype=torch.float64)[:, None]
+        h, w = cam.image_size
+        g = []
+        for d in range(D // 2):
+            pts = rays / (EPS + 2 * d * step)
+            p = official_ray_to_pixel(cam, R.T @ pts - R.T @ t)
+            p = torch.where(p < 0, torch.full_like(p, -1e5), p)
+            g.append(torch.stack([p[0] / (w - 1) * 2 - 1, p[1] / (h - 1) * 2 - 1], -1).reshape(H, W, 2))
+        grids.append(torch.stack(g))
+    return grids
+
+
+def official_inputs(images_u8, masks):
+    """Dataset.loadImages: rgb2gray (the channel mean in float64, cast back to uint8: truncated),
+    normalizeImage (NaN at the invalid pixels, (x − nanmean)/nanstd, 0 there), here in float64:
+    ``(K, h, w, 3)`` uint8 and ``(K, h, w)`` bool -> K ``(1, 1, h, w)``."""
+    out = []
+    for im, m in zip(images_u8, masks):
+        g = torch.from_numpy(im.numpy().astype(np.float64).mean(2).astype(np.uint8)).double()
+        v = g[~m]
+        out.append(torch.where(m, torch.zeros_like(g), (g - v.mean()) / v.std(unbiased=False))[None, None])
+    return out
+
+
+def official_forward(sd, imgs, grids, train=False):
+    """OmniMVSNet.forward (batch 1): the feature layers once per camera, each camera's sweep by
+    grid_sample(align_corners=True) sphere by sphere, its transfer convolution, the cameras
+    concatenated, CostCompute, softmax over the hypotheses -> (costs (1, D, H, W), index)."""
+    K = len(imgs)
+    feats = [official_features(sd, x, train) for x in imgs]
+    S = torch.cat([torch.cat([F.grid_sample(f, g[d][None], align_corners=True) for d in range(g.shape[0])], 0)
+                   .permute(1, 0, 2, 3) for f, g in zip(feats, grids)], 0)[None]  # (1, K·C, D/2, H, W)
+    costs = official_costs(sd, official_transfer(sd, S, K), train)[:, 0]
+    prob = F.softmax(costs, 1)
+    index = (prob * torch.arange(costs.shape[1], dtype=costs.dtype).view(1, -1, 1, 1)).sum(1)
+    return costs, index
 
 
 # ---- building blocks ----------------------------------------------------------------------
@@ -454,6 +547,93 @@ def test_converted_weights_compute_what_omnimvs_computes(frame):
         assert torch.allclose(V, ref[:, 0], atol=1e-9)
 
 
+# 192×200 images (the captures' 768×800 and 1532×1600 scaled): the feature layers at full size
+# take 2 and 12 s per float64 forward on one thread, and each capture needs a dozen forwards
+CAPTURE_SCALE = {"sunny_single": 0.25, "itbt_sample": 0.125}
+
+
+def omnimvs_capture(name):
+    """A shared capture at CAPTURE_SCALE: ``(rig, images (K, h, w, 3) uint8)`` (its first frame,
+    resized with cv2.INTER_AREA and kept 8-bit, what OmniMVS reads)."""
+    full = fs.Rig.from_omnimvs_config(sample_config(name))
+    rig = full.scaled(CAPTURE_SCALE[name])
+    h, w = rig.cameras[0].image_size
+    u8 = [cv2.resize(im, (w, h), interpolation=cv2.INTER_AREA) for im in fs.load_omnimvs_images(full)]
+    return rig, torch.from_numpy(np.stack(u8))
+
+
+@pytest.mark.parametrize("name", ["sunny_single", "itbt_sample"])
+def test_converted_network_is_omnimvs_on_its_own_geometry(name):
+    """Issue 26: OmniMVS's network, its whole forward restated from its formulas (its sweep grid
+    normalised by the full image and read by grid_sample(align_corners=True) on the half-resolution
+    map, its 2D network once per camera, its 8-bit grey), with random weights and non-trivial
+    BatchNorm state, beside fastsweep's variant="omnimvs" loaded through convert_omnimvs, each on
+    its own geometry and input pipeline (fastsweep: its rig, its [0, 1] float images, its sweep):
+    equal to float64 rounding in eval and in train mode (outputs, and every BatchNorm's running
+    statistics and counter after the forward), on the reference and the fused ops paths. The
+    paper's choices — pixel centres (SPEC §1), pooled BatchNorm, the float grey mean — do not give
+    OmniMVS's numbers. The invalid masks are an input of both (OmniMVS's rule: pixelToRay through
+    the direct polynomial)."""
+    rig, u8 = omnimvs_capture(name)
+    H, W, Dn = 32, 64, 32
+    masks = torch.stack([official_invalid_mask(cam) for cam in rig.cameras])  # (K, h, w) True = invalid
+    sd = official_state_dict(C, dtype=torch.float64, seed=5)
+    grids = official_grids(rig, H, W, Dn)
+    imgs = official_inputs(u8, masks)
+    # what fastsweep's reader gives (8-bit / 255 in float32), run in float64
+    images = (u8.permute(0, 3, 1, 2).float() / 255).double()[None]
+    # the input pipelines: OmniMVS's 8-bit grey; the float mean differs where R, G, B do (up to
+    # two thirds of a grey level: sunny_single; itbt_sample's frames hold one grey in all three)
+    omni_in = standardize_images(images, masks, grey="omnimvs")[0]
+    torch.testing.assert_close(omni_in, torch.cat(imgs), rtol=1e-12, atol=1e-12)
+    if bool((u8.amax(-1) != u8.amin(-1)).any()):
+        assert (standardize_images(images, masks, grey="mean")[0] - omni_in).abs().max() > 1e-3
+
+    def converted(**kw):
+        net = OmniMVSNet(rig, **omnimvs_config(sd), num_indices=Dn, size=(H, W), **kw).double()
+        missing, unexpected = net.load_state_dict(convert_omnimvs(sd), strict=False)
+        assert missing == GEOMETRY and unexpected == []
+        return net
+
+    def close(a, b, what):
+        scale = float(b.abs().max())
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9 * scale, msg=lambda m: f"{name} {what}: {m}")
+
+    for train in (False, True):
+        state = {k: v.clone() for k, v in sd.items()}
+        costs, index = official_forward(state, imgs, grids, train)
+        logp = costs.log_softmax(1)
+        expectation = (costs * logp.exp()).sum(1)
+        for ops in ("reference", "fused"):
+            net = converted(ops=ops).train(train)
+            assert net.feature_pixels == "omnimvs" and net.per_camera_bn and net.grey == "omnimvs"
+            out = net(images, masks)
+            close(out.index, index, f"index ({ops}, train={train})")
+            close(out.expectation, expectation, f"expectation ({ops}, train={train})")
+            close(out.entropy, -(logp.exp() * logp).sum(1), f"entropy ({ops}, train={train})")
+            close(out.confidence, torch.sigmoid(0.5 * expectation), f"confidence ({ops}, train={train})")
+            ours = net.state_dict()
+            for k, v in convert_omnimvs(state).items():  # the official BatchNorms' state after the forward
+                if not ("running_" in k or k.endswith("num_batches_tracked")):
+                    continue
+                if v.is_floating_point():
+                    close(ours[k], v, f"{k} (train={train})")
+                else:
+                    assert torch.equal(ours[k], v), k
+            # the 2D BatchNorms count one update per camera in training, the 3D ones one
+            assert int(ours["features.stem.1.num_batches_tracked"]) == 7 + 4 * train
+            assert int(ours["hourglass.fusion.bn.num_batches_tracked"]) == 7 + train
+        # pixel centres are another network's samples: the random weights' eval-mode index is
+        # nearly flat (±0.2 around 15.4), so there the shift moves it by 1e-4, in training by 0.8
+        centre = converted(feature_pixels="centre").train(train)(images, masks).index
+        assert (centre - index).abs().max() > (1e-5 if not train else 0.1), "pixel centres sample OmniMVS's points?"
+        if train:
+            pooled = converted(per_camera_bn=False).train()
+            assert (pooled(images, masks).index - index).abs().max() > 0.1, "pooled BatchNorm is OmniMVS's?"
+            stem = "features.stem.1.running_mean"
+            assert (pooled.state_dict()[stem] - convert_omnimvs(state)[stem]).abs().max() > 1e-6
+
+
 # ---- the network --------------------------------------------------------------------------
 
 
@@ -533,6 +713,13 @@ def test_omnimvs_variant_defaults(frame):
     rig, images, masks, _ = frame
     net = make_net(rig, variant="omnimvs")
     assert net.config["wrap_x"] is False and net.normals is False and net.in_channels == 1
+    # issue 26: OmniMVS's sampling, per-camera 2D BatchNorm and 8-bit grey; the paper's network
+    # keeps SPEC §1's pixel centres, pooled BatchNorm and the float mean
+    assert (net.feature_pixels, net.per_camera_bn, net.grey) == ("omnimvs", True, "omnimvs")
+    assert net.sweep.feature_pixels == "omnimvs" and net.config["feature_pixels"] == "omnimvs"
+    paper = make_net(rig)
+    assert (paper.feature_pixels, paper.per_camera_bn, paper.grey) == ("centre", False, "mean")
+    assert OmniMVSNet(rig, **net.config).config == net.config
     assert net.hourglass.fusion.conv.weight.shape == (2 * C, 4 * C, 3, 3, 3) and not net.transfer.wrap_x
     out = net.eval()(images, masks)
     assert out.normals is None and out.index.shape == (1, *SIZE) and torch.isfinite(out.index).all()
@@ -571,6 +758,55 @@ def test_bad_inputs(frame):
         make_net(rig, arch=1)
     with pytest.raises(ValueError, match="min_depth"):
         make_net(fs.Rig(rig.cameras, rig.poses))
+
+
+def test_per_camera_batchnorm(frame):
+    """per_camera_bn (OmniMVS's default, an option of the paper's network): in training the 2D
+    network runs once per camera, so each BatchNorm2d normalises with that camera's batch
+    statistics and updates its running statistics once per camera, in camera order; in eval mode
+    nothing changes (running statistics either way)."""
+    rig, images, masks, _ = frame
+    x = batch(images)  # B = 2
+    per = make_net(rig, per_camera_bn=True, normals=False)
+    pooled = make_net(rig, seed=1, per_camera_bn=False, normals=False)
+    pooled.load_state_dict(per.state_dict())
+    bn = per.features.stem[1]
+    stem_in = standardize_images(x, masks)  # (B, K, 1, h, w)
+    conv = per.features.stem[0]
+    mean = bn.running_mean.clone()
+    for k in range(len(rig)):  # what the per-camera updates leave: r <- 0.9 r + 0.1 (camera k's batch mean)
+        mean = 0.9 * mean + 0.1 * conv(stem_in[:, k]).mean((0, 2, 3)).detach()
+    out_per, out_pooled = per(x, masks), pooled(x, masks)
+    torch.testing.assert_close(bn.running_mean, mean, rtol=1e-5, atol=1e-6)
+    assert int(bn.num_batches_tracked) == len(rig) and int(pooled.features.stem[1].num_batches_tracked) == 1
+    assert not torch.allclose(out_per.index, out_pooled.index, atol=1e-3)  # each camera its own statistics
+    pooled.load_state_dict(per.state_dict())
+    per.eval(), pooled.eval()
+    for a, b in zip(per(x, masks)[:5], pooled(x, masks)[:5]):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match=r"^per_camera_bn: expected True, False or None"):
+        make_net(rig, per_camera_bn="yes")
+    with pytest.raises(ValueError, match=r"^grey: expected 'mean' .* or 'omnimvs'"):
+        make_net(rig, grey="luma")
+    with pytest.raises(ValueError, match=r"^feature_pixels: expected 'centre'"):
+        make_net(rig, feature_pixels="center")
+
+
+def test_omnimvs_grey_truncates_to_8_bits_as_its_rgb2gray():
+    """grey="omnimvs" is OmniMVS's rgb2gray (the channel mean of the uint8 image, cast back to
+    uint8) on fastsweep's [0, 1] images (8-bit / 255, float32 as its readers give them, or
+    float64): the same grey levels, channel sums divisible by 3 included."""
+    g = torch.Generator().manual_seed(0)
+    u8 = torch.randint(0, 256, (2, 3, 3, 40, 50), generator=g, dtype=torch.uint8)
+    u8[0, 0, :, 0, :3] = torch.tensor([[0, 255, 85], [0, 255, 85], [0, 255, 86]], dtype=torch.uint8)
+    want = torch.from_numpy(u8.numpy().astype(np.float64).mean(2).astype(np.uint8))  # rgb2gray
+    for dtype in (torch.float32, torch.float64):
+        x = u8.to(dtype) / 255
+        got = fs.nn.inputs.grey_of(x, "omnimvs")[:, :, 0] * 255
+        assert torch.equal(got.round().to(torch.uint8), want) and (got - got.round()).abs().max() < 1e-4
+        assert not torch.equal((fs.nn.inputs.grey_of(x, "mean")[:, :, 0] * 255).round().to(torch.uint8), want)
+    with pytest.raises(ValueError, match=r"^grey: expected"):
+        standardize_images(u8.float(), grey="rounded")
 
 
 def test_non_finite_lambda_v_and_non_integer_sizes_are_refused_by_name(frame):

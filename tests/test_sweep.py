@@ -464,31 +464,90 @@ def _rig(name):
 
 
 @requires_triton
+@pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
 @pytest.mark.parametrize("name", ["sunny_single", "itbt_sample", "kannala_brandt"])
-def test_in_kernel_projection_equals_sweep_grid(name):
+def test_in_kernel_projection_equals_sweep_grid(name, feature_pixels):
+    """The kernel's float64 projection and its feature-pixel convention (issue 26: OmniMVS's
+    u·(w_f − 1)/(w − 1), a negative image coordinate reading zero) against sweep_grid's."""
     from fastsweep.kernels import sweep as k
 
     rig = _rig(name)
     q = fs.inverse_depths(3, rig.min_depth)
     H, W, stride, phi = 3, 16, 4, 60.0
-    cams = ref_mod.pack_rig(rig, stride)
+    cams = ref_mod.pack_rig(rig, stride, feature_pixels)
+    assert ref_mod.packed_feature_pixels(cams) == feature_pixels
     rays = fs.equirect_rays(H, W, phi)
-    grid = fs.sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi)
+    grid = fs.sweep_grid(rig, q, H, W, stride=stride, phi_max_deg=phi, feature_pixels=feature_pixels)
     assert nan_equal(ref_mod.grid_from_packed(cams, q, rays), grid)  # the packed rig is the rig
     got = k.project_rig(cams, q, rays)
     assert torch.equal(torch.isnan(got), torch.isnan(grid))
     assert 0.2 < float(torch.isfinite(grid[..., 0]).float().mean()) < 1.0  # both valid and invalid points
+    image = fs.sweep_grid(rig, q, H, W, phi_max_deg=phi, dtype=torch.float64)  # image pixels
+    if feature_pixels == "omnimvs":
+        w = rig.cameras[0].image_size[1]
+        negative = (image < 0).any(-1) & image.isfinite().all(-1)
+        assert negative.any() == (name == "kannala_brandt")  # its field of view passes the image's edges
+        assert grid[negative].isnan().all()
+        far = image[..., 0] > w / 2 + 1  # far columns: OmniMVS's normalisation is off u/s there
+        assert ((grid[..., 0] - image[..., 0] / stride).abs()[far].nan_to_num() > 1e-3).any()
     # float64 in the kernel, then rounded: the same float32 values (at most one unit apart where
     # a float64 last bit straddles a float32 rounding boundary)
     ulp = torch.finfo(torch.float32).eps * grid.abs().nan_to_num()
     assert bool(((got - grid).abs().nan_to_num() <= ulp).all())
 
 
-@requires_triton
+def omnimvs_grid_sample(features, image_uv, image_sizes):
+    """OmniMVS's sweep, restated from its code's formulas (dataset.py buildLookupTable,
+    utils/image.py pixelToGrid, module/network.py SphericalSweep): image pixels ``p`` ``(K, N, H,
+    W, 2)`` (NaN = outside the FoV, where its rayToPixel gives −1), ``p[p < 0] = −1e5``, normalised
+    by the full image ``p/(size − 1)·2 − 1`` and read by ``grid_sample(align_corners=True)`` (zero
+    padding) on each camera's stride-2 map ``features (B, K, C, h_f, w_f)``; ``image_sizes``: K
+    ``(h, w)``."""
+    B, K, C = features.shape[:3]
+    N, H, W = image_uv.shape[1:4]
+    out = []
+    for k in range(K):
+        p = image_uv[k].nan_to_num(nan=-1.0)
+        p = torch.where(p < 0, torch.full_like(p, -1e5), p)
+        size = torch.tensor([image_sizes[k][1], image_sizes[k][0]], dtype=p.dtype)  # (w, h)
+        g = (p / (size - 1) * 2 - 1).reshape(1, N * H, W, 2).expand(B, -1, -1, -1)
+        s = F.grid_sample(features[:, k], g, mode="bilinear", padding_mode="zeros", align_corners=True)
+        out.append(s.reshape(B, C, N, H, W))
+    return torch.cat(out, 1)
+
+
 @pytest.mark.parametrize("name", ["sunny_single", "kannala_brandt"])
-def test_rig_mode_equals_grid_mode(name, monkeypatch, nan_scratch):
+def test_omnimvs_feature_pixels_are_grid_sample_of_omnimvs_normalised_grid(name):
+    """Issue 26: feature_pixels="omnimvs" samples what OmniMVS's sweep samples (its normalised
+    grid read by grid_sample(align_corners=True) on the stride-2 map), the reference to float64
+    rounding; "centre" (u/2) does not. The Kannala–Brandt rig's field of view passes the image's
+    edges, so its negative image coordinates (OmniMVS: −1e5, zero) are exercised too."""
+    rig = _rig(name)
+    q = fs.inverse_depths(4, rig.min_depth)
+    H, W = 4, 16
+    h, w = rig.cameras[0].image_size
+    feats = torch.randn(1, len(rig), 2, (h + 1) // 2, (w + 1) // 2, dtype=torch.float64,
+                        generator=torch.Generator().manual_seed(0))
+    image = fs.sweep_grid(rig, q, H, W, dtype=torch.float64)  # image pixels (stride 1), NaN outside the FoV
+    want = omnimvs_grid_sample(feats, image, [c.image_size for c in rig.cameras])
+    kw = dict(rig=rig, inverse_depths=q, size=(H, W), stride=2)
+    got = fs.reference.sweep(feats, feature_pixels="omnimvs", **kw)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(fs.sweep(feats, feature_pixels="omnimvs", **kw), want, rtol=1e-12, atol=1e-12)
+    grid = fs.sweep_grid(rig, q, H, W, stride=2, dtype=torch.float64, feature_pixels="omnimvs")
+    torch.testing.assert_close(fs.reference.sweep(feats, grid), want, rtol=1e-12, atol=1e-12)
+    centre = fs.reference.sweep(feats, **kw)
+    assert (centre - want).abs().max() > 0.05  # up to half a feature pixel apart: not OmniMVS's samples
+    assert ((image < 0).any(-1) & image.isfinite().all(-1)).any() == (name == "kannala_brandt")
+
+
+@requires_triton
+@pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
+@pytest.mark.parametrize("name", ["sunny_single", "kannala_brandt"])
+def test_rig_mode_equals_grid_mode(name, feature_pixels, monkeypatch, nan_scratch):
     """Replaces the old rig-path test (which compared sweep_grid + sweep with itself): the
-    in-kernel projection, forward and both backward paths, against the grid mode."""
+    in-kernel projection, forward and both backward paths, against the grid mode, under both
+    feature-pixel conventions (issue 26)."""
     from fastsweep.kernels import sweep as k
 
     monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
@@ -498,12 +557,12 @@ def test_rig_mode_equals_grid_mode(name, monkeypatch, nan_scratch):
     q = fs.inverse_depths(3, rig.min_depth)
     H, W = 2, 8
     feats = _features(1, len(rig), 2, h, w, torch.float32, seed=5)
-    grid = fs.sweep_grid(rig, q, H, W, stride=stride)
+    grid = fs.sweep_grid(rig, q, H, W, stride=stride, feature_pixels=feature_pixels)
     a = k.sweep_forward(feats, grid)
-    b = fs.sweep(feats, rig=rig, inverse_depths=q, size=(H, W), stride=stride)
+    b = fs.sweep(feats, rig=rig, inverse_depths=q, size=(H, W), stride=stride, feature_pixels=feature_pixels)
     assert torch.equal(a, b)
     tolerance_check("S", b, fs.reference.sweep(feats, grid), fs.reference.sweep(feats.double(), grid.double()))
-    cams, q64, rays = ops_mod.rig_tensors(rig, q, (H, W), stride, 45.0, feats.device)
+    cams, q64, rays = ops_mod.rig_tensors(rig, q, (H, W), stride, 45.0, feats.device, feature_pixels)
     g = torch.randn(a.shape, generator=torch.Generator().manual_seed(2))
     for path in ("atomic", "gather"):
         da = k.sweep_backward(g, grid, h, w, torch.float32, path=path)
@@ -511,14 +570,21 @@ def test_rig_mode_equals_grid_mode(name, monkeypatch, nan_scratch):
         assert torch.equal(da, db), path
 
 
-def test_rig_mode_reference_equals_grid_mode():
+@pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
+def test_rig_mode_reference_equals_grid_mode(feature_pixels):
+    """On the CPU the rig mode is the grid mode on sweep_grid's grid, in the features' coordinate
+    dtype: float32, and float64 for float64 features (float64 throughout: issue 26 compares
+    networks to float64 rounding), under either feature-pixel convention."""
     rig = synthetic.default_rig(scale=0.05)
     q = fs.inverse_depths(4, rig.min_depth)
-    feats = torch.randn(2, 4, 3, 19, 20, dtype=torch.float64)
-    grid = fs.sweep_grid(rig, q, 4, 8, stride=2)
-    out = fs.sweep(feats, rig=rig, inverse_depths=q, size=(4, 8), stride=2)  # CPU: the reference
-    assert torch.equal(out, fs.reference.sweep(feats, grid))
-    assert torch.equal(out, fs.reference.sweep(feats, rig=rig, inverse_depths=q, size=(4, 8), stride=2))
+    kw = dict(rig=rig, inverse_depths=q, size=(4, 8), stride=2, feature_pixels=feature_pixels)
+    for dtype in (torch.float32, torch.float64):
+        feats = torch.randn(2, 4, 3, 19, 20, dtype=dtype)
+        grid = fs.sweep_grid(rig, q, 4, 8, stride=2, dtype=dtype, feature_pixels=feature_pixels)
+        out = fs.sweep(feats, **kw)  # CPU: the reference
+        assert torch.equal(out, fs.reference.sweep(feats, grid))
+        assert torch.equal(out, fs.reference.sweep(feats, **kw))
+    assert not torch.equal(out, fs.reference.sweep(feats, grid.float()))  # the float64 points are not the float32 ones
 
 
 @requires_triton
@@ -640,6 +706,28 @@ def test_spherical_sweep_module_buffers_and_reference_path():
     assert bf(feats).dtype == torch.bfloat16
 
 
+@pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
+def test_spherical_sweep_module_feature_pixels_and_a_saved_rig_of_the_old_layout(feature_pixels):
+    """The module's convention is packed into its saved rig; a ``cameras`` buffer saved before
+    the packed rig held one (fastsweep <= 0.1.0, three columns fewer: the shipped model's) loads
+    into the module's convention, as if it had been packed today."""
+    from fastsweep.packed_rig import INTRINSICS, OLD_INTRINSICS
+
+    rig = synthetic.default_rig(scale=0.05)
+    q = fs.inverse_depths(3, rig.min_depth)
+    m = fs.nn.SphericalSweep(rig, q, (3, 8), stride=2, feature_pixels=feature_pixels)
+    assert ref_mod.packed_feature_pixels(m.cameras) == feature_pixels == m.feature_pixels
+    feats = torch.randn(1, 4, 2, 19, 20, dtype=torch.float64)
+    want = fs.reference.sweep(feats, rig=rig, inverse_depths=q, size=(3, 8), stride=2, feature_pixels=feature_pixels)
+    assert torch.equal(m(feats), want)
+    assert m.grid(torch.float64).dtype == torch.float64 and m.grid().dtype == torch.float32
+    sd = m.state_dict()
+    old = torch.cat([sd["cameras"][:, :OLD_INTRINSICS], sd["cameras"][:, INTRINSICS:]], 1)
+    fresh = fs.nn.SphericalSweep(rig, q * 0.5, (3, 8), stride=2, feature_pixels=feature_pixels)
+    fresh.load_state_dict({"cameras": old, "inverse_depths": sd["inverse_depths"]})
+    assert torch.equal(fresh.cameras, m.cameras) and torch.equal(fresh(feats), want)
+
+
 @requires_triton
 def test_spherical_sweep_module_uses_the_in_kernel_projection(monkeypatch):
     monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
@@ -706,6 +794,19 @@ def test_bad_inputs():
         fs.sweep(feats, rig=odd, inverse_depths=q, size=(2, 4))
     with pytest.raises(TypeError, match=r"rig.cameras\[0\]"):
         fs.nn.SphericalSweep(odd, q, (2, 4))
+    # the feature-pixel convention (issue 26): named; a grid holds feature pixels already
+    for call in (lambda: fs.sweep(feats, rig=rig, inverse_depths=q, size=(2, 4), feature_pixels="center"),
+                 lambda: fs.reference.sweep(feats, rig=rig, inverse_depths=q, size=(2, 4), feature_pixels=None),
+                 lambda: fs.sweep_grid(rig, q, 2, 4, feature_pixels="OmniMVS"),
+                 lambda: fs.nn.SphericalSweep(rig, q, (2, 4), feature_pixels="pixel")):
+        with pytest.raises(ValueError, match=r"^feature_pixels: expected 'centre' .* or 'omnimvs'"):
+            call()
+    for call in (lambda: fs.sweep(feats, grid, feature_pixels="omnimvs"),
+                 lambda: fs.reference.sweep(feats, grid, feature_pixels="omnimvs")):
+        with pytest.raises(ValueError, match=r"^feature_pixels: 'omnimvs' applies to the rig mode"):
+            call()
+    with pytest.raises(ValueError, match=r"^output_stride: expected a positive integer"):
+        fs.nn.SphericalSweep(rig, q, (2, 4), output_stride=0)
 
 
 @requires_triton

@@ -134,16 +134,20 @@ def test_reference_gradcheck_and_explicit_backward():
             assert torch.allclose(a, e, atol=1e-12)
 
 
-def test_rig_mode_reference_equals_grid_mode():
+@pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
+def test_rig_mode_reference_equals_grid_mode(feature_pixels):
+    """The CPU rig mode is the grid mode on sweep_grid's grid in the features' coordinate dtype
+    (float64 for float64 features), under either feature-pixel convention (issue 26)."""
     rig = synthetic.default_rig(scale=0.05)
     q = fs.inverse_depths(3, rig.min_depth)
-    feats = torch.randn(1, 4, 2, 19, 20, dtype=torch.float64)
-    weight, bias = torch.randn(3, 2, 3, 3, dtype=torch.float64), torch.randn(3, dtype=torch.float64)
-    grid = fs.sweep_grid(rig, q, 3, 8, stride=2)
-    out = fs.sweep_conv(feats, weight, bias, rig=rig, inverse_depths=q, size=(3, 8), stride=2)
-    assert torch.equal(out, fs.reference.sweep_conv(feats, weight, bias, grid=grid))
-    assert torch.equal(out, fs.reference.sweep_conv(feats, weight, bias, rig=rig, inverse_depths=q, size=(3, 8),
-                                                    stride=2))
+    kw = dict(rig=rig, inverse_depths=q, size=(3, 8), stride=2, feature_pixels=feature_pixels)
+    for dtype in (torch.float32, torch.float64):
+        feats = torch.randn(1, 4, 2, 19, 20, dtype=dtype)
+        weight, bias = torch.randn(3, 2, 3, 3, dtype=dtype), torch.randn(3, dtype=dtype)
+        grid = fs.sweep_grid(rig, q, 3, 8, stride=2, dtype=dtype, feature_pixels=feature_pixels)
+        out = fs.sweep_conv(feats, weight, bias, **kw)
+        assert torch.equal(out, fs.reference.sweep_conv(feats, weight, bias, grid=grid))
+        assert torch.equal(out, fs.reference.sweep_conv(feats, weight, bias, **kw))
 
 
 # ---- the Triton kernels against the reference (interpreter) ------------------------------------
@@ -256,17 +260,18 @@ def test_every_candidate_tile(C, Co):
 
 
 @requires_triton
-def test_rig_mode_equals_grid_mode(monkeypatch, nan_scratch):
+@pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
+def test_rig_mode_equals_grid_mode(feature_pixels, monkeypatch, nan_scratch):
     """The in-kernel projection (the sweep kernel's, shared) against the grid mode, bit for bit,
-    forward and all three gradients on both dF paths."""
+    forward and all three gradients on both dF paths, under both feature-pixel conventions."""
     from fastsweep.kernels import sweep_conv as k
 
     full = synthetic.default_rig(scale=0.05)
     rig = fs.Rig(full.cameras[1:2], full.poses[1:2], full.min_depth)  # one camera: the interpreter is slow
     q = fs.inverse_depths(2, rig.min_depth)[1:]
     H, W = 3, 6
-    cams, q64, rays = sweep_ops.rig_tensors(rig, q, (H, W), 2, 45.0, "cpu")
-    grid = fs.sweep_grid(rig, q, H, W, stride=2)
+    cams, q64, rays = sweep_ops.rig_tensors(rig, q, (H, W), 2, 45.0, "cpu", feature_pixels)
+    grid = fs.sweep_grid(rig, q, H, W, stride=2, feature_pixels=feature_pixels)
     feats, _, weight, bias = _inputs(1, 1, 2, 3, 19, 20, 1, H, W, seed=5)
     a = k.sweep_conv_forward(feats, grid, weight, bias, True)
     b = k.sweep_conv_rig_forward(feats, cams, q64, rays, weight, bias, True)
@@ -280,7 +285,8 @@ def test_rig_mode_equals_grid_mode(monkeypatch, nan_scratch):
         reference_check(b, grads, feats, grid, weight, bias, True, g)
     # the public op takes the same path
     monkeypatch.setenv("FASTSWEEP_BACKEND", "triton")
-    assert torch.equal(fs.sweep_conv(feats, weight, bias, rig=rig, inverse_depths=q, size=(H, W), stride=2), b)
+    assert torch.equal(fs.sweep_conv(feats, weight, bias, rig=rig, inverse_depths=q, size=(H, W), stride=2,
+                                     feature_pixels=feature_pixels), b)
 
 
 # ---- determinism -------------------------------------------------------------------------------
@@ -496,6 +502,10 @@ def test_bad_inputs():
         fs.sweep_conv(feats[:, :0], weight, bias, grid=grid[:0])
     with pytest.raises(TypeError, match="weight: expected a floating tensor"):
         fs.reference.sweep_conv(feats, weight.int(), grid=grid)
+    with pytest.raises(ValueError, match=r"^feature_pixels: expected 'centre'"):
+        fs.sweep_conv(feats, weight, bias, rig=rig, inverse_depths=q, size=(4, 6), feature_pixels="centered")
+    with pytest.raises(ValueError, match=r"^feature_pixels: 'omnimvs' applies to the rig mode"):
+        fs.sweep_conv(feats, weight, bias, grid=grid, feature_pixels="omnimvs")
 
 
 @requires_triton

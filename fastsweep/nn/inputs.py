@@ -15,23 +15,54 @@ from torch import Tensor
 
 from fastsweep import checks
 
-__all__ = ["standardize_images"]
+__all__ = ["standardize_images", "grey_of", "check_grey", "GREY"]
 
 # a constant image (std 0) standardises to 0 instead of 0/0 = NaN
 STD_FLOOR = 1e-6
+GREY = ("mean", "omnimvs")
+# 8-bit values stored as floats (n/255 in float32) land within ~2e-5 of their integers at the
+# 255 scale; a channel mean of integers is an integer or a third off one: truncating 255·mean
+# plus this margin gives the integer OmniMVS's uint8 truncation gives
+_UINT8_MARGIN = 1e-3
 
 
-def standardize_images(images: Tensor, masks: Optional[Tensor] = None, channels: int = 1) -> Tensor:
+def check_grey(grey) -> str:
+    """``grey`` of :func:`standardize_images`: ``"mean"`` or ``"omnimvs"``, else refused by name."""
+    if not isinstance(grey, str) or grey not in GREY:
+        raise ValueError(f"grey: expected 'mean' (the channel mean) or 'omnimvs' (OmniMVS's rgb2gray, the mean "
+                         f"truncated to 8 bits), got {grey!r}")
+    return grey
+
+
+def grey_of(images: Tensor, grey: str = "mean") -> Tensor:
+    """``(..., 3, h, w)`` colour -> ``(..., 1, h, w)`` grey, in the images' dtype.
+
+    ``"mean"``: the mean of the three channels. ``"omnimvs"``: OmniMVS's ``rgb2gray``
+    (``utils/image.py``: the channel mean of its uint8 image in float64, cast back to uint8, so
+    truncated): ``⌊255·mean⌋/255`` for images in ``[0, 1]`` (8-bit values / 255, as fastsweep's
+    readers give them), 8-bit inputs exactly as OmniMVS truncates them.
+    """
+    check_grey(grey)
+    m = images.mean(-3, keepdim=True)
+    if grey == "omnimvs":
+        m = torch.floor(m * 255 + _UINT8_MARGIN).clamp(0, 255) / 255
+    return m
+
+
+def standardize_images(images: Tensor, masks: Optional[Tensor] = None, channels: int = 1,
+                       grey: str = "mean") -> Tensor:
     """OmniMVS's input preparation.
 
     Args:
-        images: ``(B, K, 1 or 3, h, w)`` float (any float dtype; ``[0, 1]`` or any other scale:
-            the result does not depend on it).
+        images: ``(B, K, 1 or 3, h, w)`` float (any float dtype; ``[0, 1]`` or, with
+            ``grey="mean"``, any other scale: the result does not depend on it).
         masks: None (every pixel valid), ``(K, h, w)`` or ``(B, K, h, w)`` bool, True = invalid
             (outside the field of view: OmniMVS's ``invalid_mask``).
-        channels: 1 — grey: a colour image becomes the mean of its three channels (OmniMVS's
-            ``rgb2gray(channel_wise_mean=True)``, without its rounding back to uint8); 3 — colour:
-            a grey image is repeated into three channels (OmniMVS's ``use_rgb`` with a grey input).
+        channels: 1 — grey: a colour image becomes grey (:func:`grey_of`); 3 — colour: a grey
+            image is repeated into three channels (OmniMVS's ``use_rgb`` with a grey input).
+        grey: how colour becomes grey (``channels=1``): ``"mean"`` — the mean of the float
+            channels; ``"omnimvs"`` — OmniMVS's ``rgb2gray``, that mean truncated to 8 bits
+            (images in ``[0, 1]``). A grey input is taken as it is either way.
 
     Returns:
         ``(B, K, channels, h, w)`` in float32 (float64 for float64 images): each image and channel
@@ -46,9 +77,10 @@ def standardize_images(images: Tensor, masks: Optional[Tensor] = None, channels:
         raise TypeError(f"images: expected a float tensor of shape (B, K, 1 or 3, h, w), got {got}")
     if images.ndim != 5 or images.shape[2] not in (1, 3):
         raise ValueError(f"images: expected shape (B, K, 1 or 3, h, w), got {tuple(images.shape)}")
+    check_grey(grey)
     x = images.to(torch.promote_types(images.dtype, torch.float32))
     if channels == 1 and x.shape[2] == 3:
-        x = x.mean(2, keepdim=True)
+        x = grey_of(x, grey)
     elif channels == 3 and x.shape[2] == 1:
         x = x.expand(-1, -1, 3, -1, -1)
     B, K, _, h, w = x.shape

@@ -23,7 +23,11 @@ Two variants: ``"paper"`` (the default): the 3D blocks are separable (3×3×1 th
 hypotheses, BatchNorm and ELU after each), columns wrap around the seam; ``"omnimvs"``: OmniMVS
 itself (hyu-cvlab/omnimvs-pytorch ``module/network.py``): 3×3×3 convolutions with bias, ReLU,
 zero padding — parameter for parameter, so its released weights load through
-:func:`fastsweep.models.convert_omnimvs`. docs/network.md has the layer table and the deviations.
+:func:`fastsweep.models.convert_omnimvs` — and, by default, OmniMVS's sampling convention
+(``feature_pixels="omnimvs"``), its per-camera 2D BatchNorm in training and its 8-bit grey
+conversion, so that those weights run as they were trained (the paper's variant keeps SPEC §1's
+pixel centres, pooled BatchNorm and the float grey). docs/network.md has the layer table, what
+agrees with OmniMVS and how it was checked, and what still differs.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ from fastsweep.geometry import inverse_depths
 
 from .confidence import SoftArgmaxConfidence
 from .heads import NormalHead
-from .inputs import standardize_images
+from .inputs import check_grey, standardize_images
 from .layers import (Conv3dBlock, ConvTranspose3dBlock, ResBlock2d, SepConv3d, SepConvTranspose3d,
                      TransferConv)
 from .resample import SweptFeatureResampler
@@ -227,6 +231,22 @@ class OmniMVSNet(nn.Module):
         wrap_x: columns wrap around the panorama's seam in every convolution over the equirect
             grid (transfer, 3D blocks). None: True for the paper's variant, False for
             ``"omnimvs"`` (OmniMVS zero-pads). The normal head and the resampling always wrap.
+        feature_pixels: where the sweep samples the stride-2 features (:mod:`fastsweep.geometry`):
+            ``"centre"`` — image pixel u is feature pixel u/2 (SPEC §1); ``"omnimvs"`` —
+            OmniMVS's ``u·(w_f − 1)/(w − 1)`` (its grid normalised by the full image, read with
+            ``align_corners=True`` on the half-resolution map). None: ``"omnimvs"`` for
+            ``variant="omnimvs"`` (its released weights were trained so), ``"centre"`` for the
+            paper's network (SPEC §1).
+        per_camera_bn: in training mode run the 2D feature network once per camera, as OmniMVS
+            does, so each BatchNorm2d normalises with one camera's batch statistics and updates
+            its running statistics once per camera (K times per forward, in camera order);
+            False pools the B·K images (one update). Eval mode is the same either way. None:
+            True for ``"omnimvs"``, False for the paper's network (an option there: it costs the
+            K smaller convolutions' overhead, docs/network.md).
+        grey: how ``in_channels=1`` makes colour images grey (:func:`~fastsweep.nn.inputs.grey_of`):
+            ``"omnimvs"`` — OmniMVS's ``rgb2gray``, the channel mean truncated to 8 bits;
+            ``"mean"`` — the float mean. None: ``"omnimvs"`` for ``variant="omnimvs"``,
+            ``"mean"`` for the paper's network.
         arch: the layout version (:data:`ARCH_VERSION`); another value is refused.
 
     ``forward(images, masks=None, normals=None)``:
@@ -248,7 +268,8 @@ class OmniMVSNet(nn.Module):
                  normals: Optional[bool] = None, ops: str = "fused", min_depth: Optional[float] = None,
                  phi_max_deg: float = 45.0, lambda_v: float = 0.5, checkpoint: bool = False,
                  variant: str = "paper", in_channels: int = 1, transfer: bool = True,
-                 wrap_x: Optional[bool] = None, arch: int = ARCH_VERSION):
+                 wrap_x: Optional[bool] = None, arch: int = ARCH_VERSION, feature_pixels: Optional[str] = None,
+                 per_camera_bn: Optional[bool] = None, grey: Optional[str] = None):
         super().__init__()
         if arch != ARCH_VERSION:
             raise ValueError(f"arch: this fastsweep builds network layout {ARCH_VERSION} (OmniMVS's), got {arch!r} "
@@ -286,10 +307,19 @@ class OmniMVSNet(nn.Module):
             min_depth = rig.min_depth
         if min_depth is None:
             raise ValueError("min_depth: the rig has no min_depth; pass min_depth= (metres)")
+        # the omnimvs variant is OmniMVS itself by default, the paper's network keeps SPEC's choices
+        omnimvs = variant == "omnimvs"
         if normals is None:
-            normals = variant == "paper"
+            normals = not omnimvs
         if wrap_x is None:
-            wrap_x = variant == "paper"
+            wrap_x = not omnimvs
+        feature_pixels = checks.feature_pixels(("omnimvs" if omnimvs else "centre") if feature_pixels is None
+                                               else feature_pixels)
+        if per_camera_bn is None:
+            per_camera_bn = omnimvs
+        if not isinstance(per_camera_bn, bool):
+            raise ValueError(f"per_camera_bn: expected True, False or None (the variant's default), got {per_camera_bn!r}")
+        grey = check_grey(("omnimvs" if omnimvs else "mean") if grey is None else grey)
         self.rig = rig
         self.image_size = sizes.pop()
         self.num_cameras = len(rig)
@@ -301,10 +331,12 @@ class OmniMVSNet(nn.Module):
         self.lambda_v = float(lambda_v)
         self.variant, self.in_channels = variant, int(in_channels)
         self.wrap_x = bool(wrap_x)
+        self.feature_pixels, self.per_camera_bn, self.grey = feature_pixels, per_camera_bn, grey
         self.config = {"arch": ARCH_VERSION, "variant": variant, "base_channels": C, "num_indices": D,
                        "size": [H, W], "in_channels": self.in_channels, "transfer": bool(transfer),
                        "wrap_x": self.wrap_x, "normals": self.normals, "ops": ops, "min_depth": self.min_depth,
-                       "phi_max_deg": self.phi_max_deg, "lambda_v": self.lambda_v, "checkpoint": bool(checkpoint)}
+                       "phi_max_deg": self.phi_max_deg, "lambda_v": self.lambda_v, "checkpoint": bool(checkpoint),
+                       "feature_pixels": feature_pixels, "per_camera_bn": per_camera_bn, "grey": grey}
 
         q = inverse_depths(D, self.min_depth)  # float64
         self.features = FeatureExtractor(C, self.in_channels)
@@ -312,7 +344,7 @@ class OmniMVSNet(nn.Module):
         # where the stride-2 convolution centres its outputs, and what the hourglass, the head
         # and the resampling take half-resolution pixel (y, x) to be
         self.sweep = SphericalSweep(rig, q[::2], (H, W), stride=2, phi_max_deg=self.phi_max_deg,
-                                    output_stride=1 if transfer else 2)
+                                    output_stride=1 if transfer else 2, feature_pixels=feature_pixels)
         self.transfer = TransferConv(C, wrap_x=self.wrap_x) if transfer else None
         self.hourglass = Hourglass3d(self.num_cameras * C, C, checkpoint=checkpoint, wrap_x=self.wrap_x,
                                      variant=variant)
@@ -368,7 +400,7 @@ class OmniMVSNet(nn.Module):
             if self.ops == "fused":
                 S = self.sweep(features)
             else:
-                S = _ref_sweep(features, self.sweep.grid())
+                S = _ref_sweep(features, self.sweep.grid(checks.acc_dtype(features)))
         if self.transfer is None:
             return S
         with _scope("fastsweep.transfer_conv"):
@@ -378,9 +410,15 @@ class OmniMVSNet(nn.Module):
         B, masks = self._check_inputs(images, masks)
         want_normals = self._want_normals(normals)
         K, (h, w), C = self.num_cameras, self.image_size, self.base_channels
-        x = standardize_images(images, masks, self.in_channels)
-        f = self.features(x.reshape(B * K, self.in_channels, h, w).to(self.features.out.weight.dtype))
-        S = self.transfer_sweep(f.reshape(B, K, C, *f.shape[-2:]))
+        x = standardize_images(images, masks, self.in_channels, self.grey).to(self.features.out.weight.dtype)
+        if self.per_camera_bn and self.training:
+            # OmniMVS's forward: the 2D network once per camera, so each BatchNorm2d sees one
+            # camera's batch statistics and updates its running statistics once per camera
+            f = torch.stack([self.features(x[:, k]) for k in range(K)], 1)
+        else:
+            f = self.features(x.reshape(B * K, self.in_channels, h, w))
+            f = f.reshape(B, K, C, *f.shape[-2:])
+        S = self.transfer_sweep(f)
         V, levels = self.hourglass(S)
         with _scope("fastsweep.softargmax_confidence"):
             sc = self.softargmax(V) if self.ops == "fused" else _ref_softargmax(V, self.lambda_v)
@@ -399,4 +437,5 @@ class OmniMVSNet(nn.Module):
         return (f"variant={self.variant!r}, cameras={self.num_cameras}, image_size={self.image_size}, "
                 f"base_channels={self.base_channels}, num_indices={self.num_indices}, size={self.size}, "
                 f"in_channels={self.in_channels}, transfer={self.transfer is not None}, wrap_x={self.wrap_x}, "
-                f"normals={self.normals}, ops={self.ops!r}")
+                f"normals={self.normals}, ops={self.ops!r}, feature_pixels={self.feature_pixels!r}, "
+                f"per_camera_bn={self.per_camera_bn}, grey={self.grey!r}")

@@ -59,7 +59,7 @@ def _forward(features: Tensor, geom: tuple, out_dtype: torch.dtype) -> Tensor:
         k = _kernels()
         return k.sweep_forward(features, *geom, out_dtype) if len(geom) == 1 else \
             k.sweep_rig_forward(features, *geom, out_dtype)
-    grid = geom[0] if len(geom) == 1 else grid_from_packed(*geom)[None]
+    grid = geom[0] if len(geom) == 1 else grid_from_packed(*geom, dtype=checks.acc_dtype(features))[None]
     return _ref_forward(features, grid, out_dtype)
 
 
@@ -69,7 +69,9 @@ def _backward(grad: Tensor, geom: tuple, h: int, w: int, dtype: torch.dtype, cha
         if len(geom) == 1:
             return k.sweep_backward(grad, *geom, h, w, dtype, channels_last)
         return k.sweep_rig_backward(grad, *geom, h, w, dtype, channels_last)
-    grid = geom[0] if len(geom) == 1 else grid_from_packed(*geom)[None]
+    # the forward's coordinates: float64 for float64 features, float32 otherwise
+    coords = torch.float64 if dtype == torch.float64 else torch.float32
+    grid = geom[0] if len(geom) == 1 else grid_from_packed(*geom, dtype=coords)[None]
     return _in_layout(_ref_backward(grad, grid, h, w, dtype), channels_last)
 
 
@@ -240,10 +242,12 @@ _DEVICE_Q: OrderedDict = OrderedDict()
 
 
 @torch.compiler.assume_constant_result
-def _rig_constants(rig, stride: int, H: int, W: int, phi_max_deg: float, device: torch.device):
+def _rig_constants(rig, stride: int, H: int, W: int, phi_max_deg: float, device: torch.device,
+                   feature_pixels: str = "centre"):
     # Under torch.compile the packed rig and the rays are constants of the graph (traced, the
-    # packing would put hundreds of tiny ops in it); eagerly they are cached by value.
-    cams = pack_rig(rig, stride)
+    # packing would put hundreds of tiny ops in it); eagerly they are cached by value (the
+    # packed rig holds the feature-pixel convention).
+    cams = pack_rig(rig, stride, feature_pixels)
     key = (cams.numpy().tobytes(), H, W, phi_max_deg, device)
     hit = _RIG_CONSTANTS.get(key)
     if hit is None:
@@ -253,13 +257,16 @@ def _rig_constants(rig, stride: int, H: int, W: int, phi_max_deg: float, device:
     return hit
 
 
-def rig_tensors(rig, inverse_depths, size, stride: int = 1, phi_max_deg: float = 45.0, device=None):
+def rig_tensors(rig, inverse_depths, size, stride: int = 1, phi_max_deg: float = 45.0, device=None,
+                feature_pixels: str = "centre"):
     """The packed inputs of mode (b): ``(cameras (K, P), inverse_depths (N,), rays (H, W, 3))``,
-    all float64 on ``device``. Eager calls with the same rig and values get the same tensors
-    back (so the deterministic backward finds its cached inverse map again)."""
+    all float64 on ``device``; ``feature_pixels`` (``"centre"`` / ``"omnimvs"``) is packed with the
+    cameras. Eager calls with the same rig and values get the same tensors back (so the
+    deterministic backward finds its cached inverse map again)."""
     q = torch.as_tensor(inverse_depths, dtype=torch.float64)
     device = torch.device(device) if device is not None else q.device
-    cams, rays = _rig_constants(rig, int(stride), int(size[0]), int(size[1]), float(phi_max_deg), device)
+    cams, rays = _rig_constants(rig, int(stride), int(size[0]), int(size[1]), float(phi_max_deg), device,
+                                checks.feature_pixels(feature_pixels))
     if q.device.type == "cpu" and device.type != "cpu" and not torch.compiler.is_compiling():
         key = (q.numpy().tobytes(), device)
         hit = _DEVICE_Q.get(key)
@@ -283,7 +290,8 @@ def sweep_packed(features, cameras: Tensor, inverse_depths: Tensor, rays: Tensor
 
 
 def sweep(features, grid: Tensor | None = None, *, rig=None, inverse_depths=None, size=None,
-          stride: int = 1, phi_max_deg: float = 45.0, out_dtype: torch.dtype | None = None) -> Tensor:
+          stride: int = 1, phi_max_deg: float = 45.0, out_dtype: torch.dtype | None = None,
+          feature_pixels: str = "centre") -> Tensor:
     """Sweep fisheye feature maps onto spheres around the rig centre (SPEC §2.1).
 
     Args:
@@ -296,8 +304,13 @@ def sweep(features, grid: Tensor | None = None, *, rig=None, inverse_depths=None
             :class:`fastsweep.Rig` of OCam / Kannala–Brandt cameras, ``(D,)`` inverse depths
             (1/m), ``size=(H, W)`` and the features' stride. On CUDA the cameras are projected
             inside the kernel in float64 (no grid exists); the result equals mode (a) on
-            ``fs.sweep_grid(rig, inverse_depths, H, W, stride, phi_max_deg)``.
+            ``fs.sweep_grid(rig, inverse_depths, H, W, stride, phi_max_deg,
+            feature_pixels=feature_pixels)`` (float32; float64 for float64 features).
         out_dtype: the volume's dtype (default the features'); accumulation is float32 always.
+        feature_pixels: mode (b): ``"centre"`` (image pixel u is feature pixel u/s, SPEC §1) or
+            ``"omnimvs"`` (OmniMVS's ``u·(w_f − 1)/(w − 1)``, for networks trained with it;
+            :mod:`fastsweep.geometry`). A grid holds feature pixels already: make it with
+            ``fs.sweep_grid(..., feature_pixels=...)``.
 
     Returns:
         ``S (B, K·C, D, H, W)`` in ``out_dtype``, camera-major channels:
@@ -315,9 +328,10 @@ def sweep(features, grid: Tensor | None = None, *, rig=None, inverse_depths=None
     """
     F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
+    checks.grid_feature_pixels(grid, feature_pixels)
     if grid is None:
         rig, q, size, stride, phi = checks.sweep_rig_args(F, rig, inverse_depths, size, stride, phi_max_deg)
-        return sweep_packed(F, *rig_tensors(rig, q, size, stride, phi, F.device), out_dtype)
+        return sweep_packed(F, *rig_tensors(rig, q, size, stride, phi, F.device, feature_pixels), out_dtype)
     if rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
     F, grid = checks.sweep_args(F, grid)

@@ -44,7 +44,7 @@ def _forward(features: Tensor, geom: tuple, weight: Tensor, bias: Optional[Tenso
         if len(geom) == 1:
             return k.sweep_conv_forward(features, *geom, weight, bias, wrap_x, out_dtype)
         return k.sweep_conv_rig_forward(features, *geom, weight, bias, wrap_x, out_dtype)
-    return _ref_forward(features, packed_grid(geom), weight, bias, wrap_x, out_dtype)
+    return _ref_forward(features, packed_grid(geom, checks.acc_dtype(features)), weight, bias, wrap_x, out_dtype)
 
 
 def _backward(grad: Tensor, features: Tensor, geom: tuple, weight: Tensor, bias: Optional[Tensor], wrap_x: bool,
@@ -55,7 +55,8 @@ def _backward(grad: Tensor, features: Tensor, geom: tuple, weight: Tensor, bias:
         fn = k.sweep_conv_backward if len(geom) == 1 else k.sweep_conv_rig_backward
         grads = fn(grad, features, *geom, weight, bias, wrap_x, needs)
     else:
-        dF, dW, dB = _ref_backward(grad, features, packed_grid(geom), weight, bias, wrap_x)
+        dF, dW, dB = _ref_backward(grad, features, packed_grid(geom, checks.acc_dtype(features)), weight, bias,
+                                   wrap_x)
         grads = (torch.empty_like(features).copy_(dF), dW, dB)  # in the features' layout, as the kernels
     return [g for g, need in zip(grads, needs) if need and g is not None]
 
@@ -241,7 +242,7 @@ def sweep_conv_packed(features, weight: Tensor, bias: Optional[Tensor], cameras:
 
 def sweep_conv(features, weight: Tensor, bias: Optional[Tensor] = None, *, grid: Optional[Tensor] = None, rig=None,
                inverse_depths=None, size=None, stride: int = 1, phi_max_deg: float = 45.0, wrap_x: bool = True,
-               out_dtype: Optional[torch.dtype] = None) -> Tensor:
+               out_dtype: Optional[torch.dtype] = None, feature_pixels: str = "centre") -> Tensor:
     """The full-resolution sweep and OmniMVS's 3×3 stride-2 transfer convolution, fused: no
     full-resolution volume is written, read or kept for the backward.
 
@@ -258,6 +259,8 @@ def sweep_conv(features, weight: Tensor, bias: Optional[Tensor] = None, *, grid:
         rig, inverse_depths, size, stride, phi_max_deg: mode (b), instead of ``grid``: the rig,
             ``(D,)`` inverse depths, ``size=(H, W)`` the *full* resolution and the features' stride;
             projected inside the kernel on CUDA.
+        feature_pixels: mode (b): ``"centre"`` (SPEC §1) or ``"omnimvs"`` (OmniMVS's normalisation,
+            for networks trained with it; :mod:`fastsweep.geometry`), as in :func:`fastsweep.sweep`.
         wrap_x: columns wrap around the seam (the default, as :func:`fastsweep.resample`); False
             reads zero past the first and last column (OmniMVS). Rows past the top and bottom
             read zero either way.
@@ -281,9 +284,11 @@ def sweep_conv(features, weight: Tensor, bias: Optional[Tensor] = None, *, grid:
     """
     F = checks.sweep_cameras(checks.sweep_features(features))
     out_dtype = checks.sweep_out_dtype(out_dtype, F)
+    checks.grid_feature_pixels(grid, feature_pixels)
     if grid is None:
         rig, q, size, stride, phi = checks.sweep_rig_args(F, rig, inverse_depths, size, stride, phi_max_deg)
-        return sweep_conv_packed(F, weight, bias, *rig_tensors(rig, q, size, stride, phi, F.device), wrap_x, out_dtype)
+        return sweep_conv_packed(F, weight, bias, *rig_tensors(rig, q, size, stride, phi, F.device, feature_pixels),
+                                 wrap_x, out_dtype)
     if rig is not None:
         raise ValueError("grid: pass either a grid or rig=, inverse_depths=, size= (not both)")
     F, grid = checks.sweep_args(F, grid)
