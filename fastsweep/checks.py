@@ -27,29 +27,33 @@ def check_float(name: str, t, expected: str) -> torch.Tensor:
     return t
 
 
+def _finite(value):
+    # a finite float of a Python / NumPy / one-element tensor number, else None (bools and
+    # strings are not numbers here: float(True) and float("32") would pass them)
+    if isinstance(value, (bool, str)):
+        return None
+    try:
+        f = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        return None
+    return f if math.isfinite(f) else None
+
+
 def integer(name: str, value, expected: str = "an integer") -> int:
     """``value`` as an ``int``: an int or an integral float / NumPy / tensor scalar (32, 32.0);
     anything else (32.5, nan, "32", True) is refused naming ``name`` instead of truncated."""
-    if not isinstance(value, bool) and not isinstance(value, str):
-        try:
-            f = float(value)
-        except (TypeError, ValueError, RuntimeError):
-            f = None
-        if f is not None and math.isfinite(f) and f == int(f):
-            return int(f)
-    raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    f = _finite(value)
+    if f is None or f != int(f):
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    return int(f)
 
 
 def finite_float(name: str, value, expected: str = "a finite number") -> float:
     """``value`` as a finite ``float``; NaN, ±inf, bools and non-numbers are refused naming ``name``."""
-    if not isinstance(value, (bool, str)):
-        try:
-            f = float(value)
-        except (TypeError, ValueError, RuntimeError):
-            f = None
-        if f is not None and math.isfinite(f):
-            return f
-    raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    f = _finite(value)
+    if f is None:
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    return f
 
 
 def feature_pixels(value) -> str:

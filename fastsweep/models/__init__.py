@@ -21,8 +21,9 @@ works wherever a checkpoint path does). ``python -m fastsweep.models package CKP
 --command "..." --eval eval.json`` installs a trained checkpoint here with its metadata.
 
 OmniMVS's own released weights (hyu-cvlab/omnimvs-pytorch) run through fastsweep's ops as the
-``variant="omnimvs"`` network: :func:`convert_omnimvs` renames their tensors, :func:`omnimvs_config`
-reads C and the input channels from them.
+``variant="omnimvs"`` network, as they were trained (that variant's sampling convention, BatchNorm
+and grey input are OmniMVS's by default): :func:`convert_omnimvs` renames their tensors,
+:func:`omnimvs_config` reads C and the input channels from them.
 """
 
 from __future__ import annotations
@@ -283,8 +284,11 @@ def convert_omnimvs(state_dict) -> dict:
         missing, unexpected = net.load_state_dict(convert_omnimvs(sd), strict=False)
         # missing == ["sweep.cameras", "sweep.inverse_depths"], unexpected == []
 
-    fastsweep samples at feature pixel u/2 for image pixel u (SPEC §1), OmniMVS's grids land up
-    to half a feature pixel off at the far edge: outputs agree closely, not bitwise.
+    With ``variant="omnimvs"``'s defaults — OmniMVS's feature-pixel convention
+    (``feature_pixels="omnimvs"``, not SPEC §1's pixel centres), per-camera 2D BatchNorm in
+    training, its 8-bit grey — the network computes what OmniMVS's does on its own geometry, to
+    float64 rounding in eval and train mode (docs/network.md says how that was checked); with
+    ``feature_pixels="centre"`` the same weights sample up to half a feature pixel elsewhere.
     """
     sd = _omnimvs_state(state_dict)
     cfg = omnimvs_config(sd)
