@@ -3,8 +3,10 @@
 A *sampling point* is (camera k, sphere i, output pixel y·W + x). Mode (a) reads its
 feature-pixel coordinates from a grid ``(G, K, N, H, W, 2)``; mode (b) (``RIG``) projects it
 inside the kernel from the rig packed by :func:`fastsweep.reference.sweep.pack_rig`, in float64,
-and rounds ``(u, v)`` to float32 exactly where :func:`fastsweep.sweep_grid` rounds its float32
-grid: both modes then sample the same points and share every line after the coordinates.
+in the packed feature-pixel convention (its divisors; ``"omnimvs"`` also drops points with a
+negative image coordinate), and rounds ``(u, v)`` to float32 exactly where
+:func:`fastsweep.sweep_grid` rounds its float32 grid: both modes then sample the same points and
+share every line after the coordinates.
 
 Forward: a program owns BLOCK_P consecutive output pixels of one camera (and grid batch) and a
 chunk of BLOCK_D spheres, one pixel per thread. Per sphere it computes the four taps and gathers

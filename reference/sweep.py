@@ -6,7 +6,9 @@
 out tap by tap so that it is defined for w = 1 or h = 1 too and its backward can be stated.
 
 Mode (b), sampling where the rig's cameras see each sphere point, is defined here as mode (a) on
-the grid :func:`fastsweep.sweep_grid` computes (float64, rounded to float32). The registered op
+the grid :func:`fastsweep.sweep_grid` computes (float64, rounded to float32; kept in float64 for
+float64 features), in the rig's feature-pixel convention (``"centre"`` or ``"omnimvs"``,
+:mod:`fastsweep.geometry`). The registered op
 takes the rig *packed* into a small float64 tensor (:func:`pack_rig`, one row per camera; the
 kernels read the same rows), so this module also states that format and its inverse.
 """
