@@ -16,7 +16,7 @@ import torch.nn.functional as F
 import fastsweep as fs
 import fastsweep.nn.network as network_module
 import fastsweep.nn.resample as resample_module
-from conftest import sample_config, tolerance_check
+from conftest import tolerance_check
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model, save_checkpoint
 from fastsweep.models import convert_omnimvs, omnimvs_config
@@ -555,6 +555,8 @@ CAPTURE_SCALE = {"sunny_single": 0.25, "itbt_sample": 0.125}
 def omnimvs_capture(name):
     """A shared capture at CAPTURE_SCALE: ``(rig, images (K, h, w, 3) uint8)`` (its first frame,
     resized with cv2.INTER_AREA and kept 8-bit, what OmniMVS reads)."""
+    from conftest import sample_config  # skips when ../shared is absent
+
     full = fs.Rig.from_omnimvs_config(sample_config(name))
     rig = full.scaled(CAPTURE_SCALE[name])
     h, w = rig.cameras[0].image_size
