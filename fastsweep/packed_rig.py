@@ -13,6 +13,7 @@ OCAM, KANNALA_BRANDT = 0, 1
 # a_0..a_n (ρ(θ)); Kannala–Brandt's θ_d(θ) = [0, 1, 0, k1, 0, k2, 0, k3, 0, k4]. Horner over
 # zero-padded leading coefficients gives bit-for-bit the unpadded value.
 FEATURE_PIXELS = ("centre", "omnimvs")
-# The layout before PIXELS and DIVISORS existed (fastsweep <= 0.1.0 checkpoints hold it): the same
-# columns up to IMAGE_SIZE, then INTRINSICS at 21; SphericalSweep upgrades such a saved rig on load.
-OLD_INTRINSICS = 21
+# What a SphericalSweep's state_dict saves: the rows without PIXELS and DIVISORS (the convention is
+# the module's argument, in net.config), INTRINSICS at SAVED_INTRINSICS: the layout checkpoints
+# had before the convention existed, so old and new checkpoints load alike.
+SAVED_INTRINSICS = 21

@@ -707,11 +707,11 @@ def test_spherical_sweep_module_buffers_and_reference_path():
 
 
 @pytest.mark.parametrize("feature_pixels", ["centre", "omnimvs"])
-def test_spherical_sweep_module_feature_pixels_and_a_saved_rig_of_the_old_layout(feature_pixels):
-    """The module's convention is packed into its saved rig; a ``cameras`` buffer saved before
-    the packed rig held one (fastsweep <= 0.1.0, three columns fewer: the shipped model's) loads
-    into the module's convention, as if it had been packed today."""
-    from fastsweep.packed_rig import INTRINSICS, OLD_INTRINSICS
+def test_spherical_sweep_module_feature_pixels_and_its_saved_rig(feature_pixels):
+    """The module's convention is packed into the rig the kernels read; its state_dict saves the
+    rows without the convention's columns (the layout every checkpoint has, the shipped model's
+    included: shapes stay what a loader checks), and loading puts the module's own back."""
+    from fastsweep.packed_rig import INTRINSICS, SAVED_INTRINSICS
 
     rig = synthetic.default_rig(scale=0.05)
     q = fs.inverse_depths(3, rig.min_depth)
@@ -722,10 +722,16 @@ def test_spherical_sweep_module_feature_pixels_and_a_saved_rig_of_the_old_layout
     assert torch.equal(m(feats), want)
     assert m.grid(torch.float64).dtype == torch.float64 and m.grid().dtype == torch.float32
     sd = m.state_dict()
-    old = torch.cat([sd["cameras"][:, :OLD_INTRINSICS], sd["cameras"][:, INTRINSICS:]], 1)
+    saved = torch.cat([m.cameras[:, :SAVED_INTRINSICS], m.cameras[:, INTRINSICS:]], 1)
+    assert torch.equal(sd["cameras"], saved) and sd["cameras"].shape[1] == m.cameras.shape[1] - 3
     fresh = fs.nn.SphericalSweep(rig, q * 0.5, (3, 8), stride=2, feature_pixels=feature_pixels)
-    fresh.load_state_dict({"cameras": old, "inverse_depths": sd["inverse_depths"]})
+    assert fresh.state_dict()["cameras"].shape == saved.shape  # what a shape-checking loader compares
+    fresh.load_state_dict(sd)
     assert torch.equal(fresh.cameras, m.cameras) and torch.equal(fresh(feats), want)
+    other = "centre" if feature_pixels == "omnimvs" else "omnimvs"  # the convention is the module's
+    loaded = fs.nn.SphericalSweep(rig, q, (3, 8), stride=2, feature_pixels=other)
+    loaded.load_state_dict(sd)
+    assert ref_mod.packed_feature_pixels(loaded.cameras) == other
 
 
 @requires_triton

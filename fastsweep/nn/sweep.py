@@ -10,7 +10,7 @@ from fastsweep.cameras import Rig
 from fastsweep.geometry import equirect_rays, feature_pixel_divisors
 from fastsweep.ops import sweep as _sweep
 from fastsweep.ops.sweep import sweep_packed
-from fastsweep.packed_rig import FEATURE_PIXELS, IMAGE_SIZE, INTRINSICS, OLD_INTRINSICS, STRIDE
+from fastsweep.packed_rig import FEATURE_PIXELS, IMAGE_SIZE, INTRINSICS, SAVED_INTRINSICS, STRIDE
 from fastsweep.reference.sweep import grid_from_packed, pack_rig
 
 _GEOMETRY = ("cameras", "inverse_depths", "rays")
@@ -45,8 +45,9 @@ class SphericalSweep(nn.Module):
     projection needs float64): ``cameras`` ``(K, P)`` (the packed rig,
     :func:`fastsweep.reference.sweep.pack_rig`) and ``inverse_depths`` ``(N,)``, both saved in
     ``state_dict``; ``rays`` ``(⌈H/r⌉, ⌈W/r⌉, 3)``, recomputed from ``size``, ``output_stride`` and
-    ``phi_max_deg``, not saved. A ``cameras`` saved before the packed rig held its feature-pixel
-    convention (fastsweep ≤ 0.1.0) loads with this module's ``feature_pixels``.
+    ``phi_max_deg``, not saved. ``state_dict`` saves ``cameras`` without the convention's columns
+    (the layout of checkpoints from before it existed; the convention is this module's
+    ``feature_pixels``, in ``net.config``), and loading puts this module's back.
     """
 
     def __init__(self, rig: Rig, inverse_depths, size, stride: int = 1, phi_max_deg: float = 45.0,
@@ -69,21 +70,26 @@ class SphericalSweep(nn.Module):
         self.register_buffer("rays", rays, persistent=False)
         self._grid = None  # (key, grid): the CPU reference's grid
 
+    def _save_to_state_dict(self, destination, prefix, keep_vars):
+        super()._save_to_state_dict(destination, prefix, keep_vars)
+        # the rows without the convention's columns (packed_rig.SAVED_INTRINSICS): the convention is
+        # this module's argument, and checkpoints keep the one layout they have always had
+        t = destination[prefix + "cameras"]
+        destination[prefix + "cameras"] = torch.cat([t[:, :SAVED_INTRINSICS], t[:, INTRINSICS:]], 1)
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
-        # a packed rig of the layout before PIXELS / DIVISORS: the same camera rows without those
-        # three columns; they are inserted (this module's convention, the saved rows' stride)
+        # the saved rows get this module's convention columns back (from their own stride and sizes)
         key = prefix + "cameras"
         saved = state_dict.get(key)
-        inserted = INTRINSICS - OLD_INTRINSICS
         if (isinstance(saved, torch.Tensor) and saved.ndim == 2 and saved.dtype == torch.float64
-                and saved.shape[1] == self.cameras.shape[1] - inserted):
+                and saved.shape[1] == self.cameras.shape[1] - (INTRINSICS - SAVED_INTRINSICS)):
             cols = []
             for row in saved.detach().to("cpu").tolist():
                 size = (int(row[IMAGE_SIZE]), int(row[IMAGE_SIZE + 1]))
                 div = feature_pixel_divisors(size, int(row[STRIDE]), self.feature_pixels)
                 cols.append([float(FEATURE_PIXELS.index(self.feature_pixels)), *div])
             new = torch.tensor(cols, dtype=torch.float64).to(saved.device)
-            state_dict[key] = torch.cat([saved[:, :OLD_INTRINSICS], new, saved[:, OLD_INTRINSICS:]], 1)
+            state_dict[key] = torch.cat([saved[:, :SAVED_INTRINSICS], new, saved[:, SAVED_INTRINSICS:]], 1)
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def _apply(self, fn, recurse=True):
