@@ -6,9 +6,12 @@ Each check names the argument and the expected shape, and runs before any kernel
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .dtypes import FLOAT_DTYPES, acc_dtype  # noqa: F401  (re-exported: the ops and references use them from here)
+from .packed_rig import FEATURE_PIXELS
 
 
 def _shape(t) -> str:
@@ -22,6 +25,53 @@ def check_float(name: str, t, expected: str) -> torch.Tensor:
         raise TypeError(f"{name}: expected a floating tensor (float16/bfloat16/float32/float64) of shape "
                         f"{expected}, got dtype {t.dtype}")
     return t
+
+
+def _finite(value):
+    # a finite float of a Python / NumPy / one-element tensor number, else None (bools and
+    # strings are not numbers here: float(True) and float("32") would pass them)
+    if isinstance(value, (bool, str)):
+        return None
+    try:
+        f = float(value)
+    except (TypeError, ValueError, RuntimeError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def integer(name: str, value, expected: str = "an integer") -> int:
+    """``value`` as an ``int``: an int or an integral float / NumPy / tensor scalar (32, 32.0);
+    anything else (32.5, nan, "32", True) is refused naming ``name`` instead of truncated."""
+    f = _finite(value)
+    if f is None or f != int(f):
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    return int(f)
+
+
+def finite_float(name: str, value, expected: str = "a finite number") -> float:
+    """``value`` as a finite ``float``; NaN, ±inf, bools and non-numbers are refused naming ``name``."""
+    f = _finite(value)
+    if f is None:
+        raise ValueError(f"{name}: expected {expected}, got {value!r}")
+    return f
+
+
+def feature_pixels(value) -> str:
+    """The feature-pixel convention of a sweep (:mod:`fastsweep.geometry`): ``"centre"`` or ``"omnimvs"``."""
+    if not isinstance(value, str) or value not in FEATURE_PIXELS:
+        raise ValueError(f"feature_pixels: expected 'centre' (feature pixel j on image pixel s·j, SPEC §1) or "
+                         f"'omnimvs' (OmniMVS's u·(w_f − 1)/(w − 1)), got {value!r}")
+    return value
+
+
+def grid_feature_pixels(grid, value) -> str:
+    """``feature_pixels`` of a sweep: any convention for the rig mode; a grid holds feature pixels
+    already, so with one only the default is taken (another would be silently ignored)."""
+    feature_pixels(value)
+    if grid is not None and value != "centre":
+        raise ValueError(f"feature_pixels: {value!r} applies to the rig mode (rig=, inverse_depths=, size=); a grid "
+                         "holds feature pixels already: make it with fs.sweep_grid(..., feature_pixels=...)")
+    return value
 
 
 def same_device(**tensors: torch.Tensor) -> None:
@@ -124,7 +174,8 @@ def sweep_rig_args(features: torch.Tensor, rig, inverse_depths, size, stride, ph
                             f"got {type(cam).__name__}; pass grid=fs.sweep_grid(rig, ...) instead")
     q = (inverse_depths if isinstance(inverse_depths, torch.Tensor)
          else torch.as_tensor(inverse_depths, dtype=torch.float64))
-    if q.ndim != 1 or q.shape[0] < 1 or not (q.is_floating_point() or q.dtype in (torch.int32, torch.int64)):
+    # D = 0 is an empty volume, as in the grid mode (size-0 hypothesis axes, README's empty-input rule)
+    if q.ndim != 1 or not (q.is_floating_point() or q.dtype in (torch.int32, torch.int64)):
         raise ValueError(f"inverse_depths: expected a (D,) tensor of inverse depths (1/m), got {_shape(q)} {q.dtype}")
     q = q.to(torch.float64)
     if q.device.type == "cpu" and not torch.compiler.is_compiling() and not bool(torch.isfinite(q).all()):
