@@ -62,13 +62,15 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     G, _, D, H, W, _ = grid.shape
     acc = checks.acc_dtype(features)
     out = features.new_zeros((B, K, C, D * H * W), dtype=acc)
+    # A tap outside the map has weight 0, which zeroes a finite feature exactly: only maps holding
+    # inf or NaN need each term masked (one pass over the small maps instead of one per tap).
+    finite = bool(torch.isfinite(features).all())
     for k in range(K if h * w else 0):  # a map of no pixels has no taps: every sample is 0
         fk = features[:, k].reshape(B, C, h * w).to(acc)
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
             term = fk.gather(2, idx) * wgt[:, None, :].to(acc)
-            # in place: a zero-filled twin of every term cost a fill and a select per tap (issue 29)
-            out[:, k] += term.masked_fill_(~inside[:, None, :], 0)
+            out[:, k] += term if finite else term.masked_fill_(~inside[:, None, :], 0)
     return out.reshape(B, K * C, D, H, W).to(out_dtype or features.dtype)
 
 
@@ -82,11 +84,12 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
     acc = checks.acc_dtype(grad)
     g = grad.reshape(B, K, C, D * H * W).to(acc)
     out = grad.new_zeros((B, K, C, h * w), dtype=acc)
+    finite = bool(torch.isfinite(g).all())  # as in the forward: weight 0 zeroes a finite gradient
     for k in range(K if h * w else 0):  # nothing to scatter into
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)
             term = g[:, k] * wgt[:, None, :].to(acc)
-            out[:, k].scatter_add_(2, idx, term.masked_fill_(~inside[:, None, :], 0))
+            out[:, k].scatter_add_(2, idx, term if finite else term.masked_fill_(~inside[:, None, :], 0))
     return out.reshape(B, K, C, h, w).to(dtype or grad.dtype)
 
 

@@ -111,6 +111,13 @@ def test_reference_outside_taps_add_exact_zeros():
     grid = torch.tensor([[[[[3.0, 1.0], [4.0, 1.0], [3.5, 1.0]]]]], dtype=torch.float64)
     out = fs.reference.sweep(feats, grid)[0, 0, 0, 0]
     assert out.tolist() == [math.inf, 0.0, math.inf]
+    # and backward: an inf gradient at a sample whose taps all lie outside scatters nothing onto
+    # the edge pixels its taps clamp to (finite maps skip the mask: weight 0 zeroes them exactly)
+    from fastsweep.reference.sweep import sweep_backward
+    grid = torch.tensor([[[[[4.5, 1.0], [3.0, 1.0]]]]], dtype=torch.float64)
+    g = torch.tensor([math.inf, 2.0], dtype=torch.float64).view(1, 1, 1, 1, 2)
+    dF = sweep_backward(g, grid, 3, 4)[0, 0, 0]
+    assert dF[1, 3] == 2.0 and int(torch.isfinite(dF).sum()) == 12 and float(dF.abs().sum()) == 2.0
 
 
 def test_size_one_maps():

@@ -105,7 +105,13 @@ class FeatureExtractor(nn.Module):
         self.out = nn.Conv2d(channels, channels, 3, padding=1, bias=True)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.out(self.blocks(self.stem(x)))
+        if x.device.type != "cpu":
+            return self.out(self.blocks(self.stem(x)))
+        # oneDNN runs these convolutions of few channels about 4x faster forward and backward in
+        # channels-last (C = 4: 10 ms instead of 49 ms per 3x3 convolution at batch 16, issue 29);
+        # BatchNorm and ReLU keep the layout, so only the input and the output change it
+        y = self.out(self.blocks(self.stem(x.contiguous(memory_format=torch.channels_last))))
+        return y.contiguous()
 
 
 class EncoderStage(nn.Module):
