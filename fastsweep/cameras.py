@@ -506,7 +506,7 @@ class Rig:
             h, w = cam.image_size
             size = (int(round(h * s)), int(round(w * s)))
             if min(size) < 1:
-                raise ValueError(f"scale: {scale} shrinks the {h}x{w} images to nothing")
+                raise ValueError(f"scale: {scale} shrinks the {w}x{h} (W x H) images to nothing")
             if isinstance(cam, OCamModel):
                 poly = [p * s ** (1 - i) for i, p in enumerate(cam.poly.tolist())]
                 cams.append(OCamModel(inv_poly=[a * s for a in cam.inv_poly.tolist()], poly=poly,
@@ -663,9 +663,12 @@ def load_omnimvs_images(rig_or_config, frame: int | None = None, grey: bool = Fa
     root = os.path.dirname(os.path.abspath(rig.config_path))
     images = []
     for i, cam in enumerate(cfg["cameras"]):
-        p = os.path.join(root, fmt % (int(cam.get("cam_id", i + 1)), frame))
+        cam_id = int(cam.get("cam_id", i + 1))  # the number in the folder name (cam1), as the dataset names it
+        p = os.path.join(root, fmt % (cam_id, frame))
+        if not os.path.isfile(p):  # asked first: cv2.imread would print its own warning on stderr
+            raise FileNotFoundError(f"{p}: image of camera {cam_id}, frame {frame} not found")
         img = cv2.imread(p, cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
         if img is None:
-            raise FileNotFoundError(f"{p}: image of camera {i} frame {frame} not found")
+            raise ValueError(f"{p}: image of camera {cam_id}, frame {frame} could not be read")
         images.append(img if grey else cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
     return images

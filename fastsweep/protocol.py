@@ -160,7 +160,7 @@ class Protocol:
             return inv
         gt_phi = 180.0 * gh / gw
         if gt_phi + 1e-9 < phi_max_deg:
-            raise ValueError(f"{where}: ground truth {gh}x{gw} covers ±{gt_phi:g}°, less than the output's "
+            raise ValueError(f"{where}: ground truth of {gw}x{gh} (W x H) covers ±{gt_phi:g}°, less than the output's "
                              f"±{phi_max_deg:g}°")
         y = np.arange(H, dtype=np.float64)
         lat = (y - (H - 1) / 2) / ((H - 1) / 2) * phi_max_deg if H > 1 else np.zeros(1)

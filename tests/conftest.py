@@ -1,5 +1,9 @@
 """Shared test set-up.
 
+* ``OMP_WAIT_POLICY=PASSIVE`` (unless set): torch's OpenMP threads sleep instead of spinning
+  while they wait, which on a loaded machine keeps two threads from running slower than one (as
+  the command line does, fastsweep/cli.py). libgomp reads it once when torch loads it, so it is
+  set before torch's import.
 * Without a GPU, Triton kernels run under the interpreter: ``TRITON_INTERPRET=1`` must be set
   before triton is imported, so it is set here, first.
 * torch.compile gets a fresh cache directory (see below).
@@ -16,7 +20,9 @@ import pathlib
 import shutil
 import tempfile
 
-import torch
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
 
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")

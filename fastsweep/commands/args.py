@@ -14,11 +14,14 @@ import sys
 import traceback
 
 __all__ = ["CommandError", "ArgumentParser", "run", "positive_int", "nonnegative_int", "positive_float",
-           "nonnegative_float", "probability", "size_wh", "device", "existing_dir", "existing_path", "resolve_device",
-           "DEBUG_ENV"]
+           "nonnegative_float", "probability", "size_wh", "seed", "use_threads", "device", "existing_dir",
+           "existing_path", "capture_folder", "output_folder", "frames_text", "pick_frames", "resolve_device", "DEBUG_ENV", "SEED_LIMIT"]
 
 # set to 1 for the full traceback of an unexpected error
 DEBUG_ENV = "FASTSWEEP_TRACEBACK"
+# seeds are 0 <= seed < 2**29: the range fastsweep.data.training_seeds numbers a run's scenes in
+# (kept here as a number: parsing a seed must not import torch)
+SEED_LIMIT = 1 << 29
 
 
 class CommandError(Exception):
@@ -30,7 +33,9 @@ class _Formatter(argparse.HelpFormatter):
 
     def _get_help_string(self, action):
         text = action.help or ""
-        if "default" in text or action.default in (None, False, argparse.SUPPRESS) or action.nargs == 0:
+        # identity, not ==: a default of 0 (--seed) equals False and must still be shown
+        if ("default" in text or action.default is None or action.default is False
+                or action.default is argparse.SUPPRESS or action.nargs == 0):
             return text
         if action.option_strings or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE):
             return text + " (default: %(default)s)"
@@ -38,12 +43,16 @@ class _Formatter(argparse.HelpFormatter):
 
 
 class ArgumentParser(argparse.ArgumentParser):
-    """argparse with one-line errors (``prog: argument --x: ...``, exit 2) and the defaults in
-    the help."""
+    """argparse with one-line errors (``prog: argument --x: ...``, exit 2), the defaults in the
+    help and, unless ``threads_option=False``, the ``--threads`` every command takes (:func:`run`
+    applies it)."""
 
-    def __init__(self, *args, **kwargs):
+    def __init__(self, *args, threads_option: bool = True, **kwargs):
         kwargs.setdefault("formatter_class", _Formatter)
         super().__init__(*args, **kwargs)
+        if threads_option:
+            self.add_argument("--threads", type=positive_int, default=None, metavar="N",
+                              help="CPU threads for torch (default: OMP_NUM_THREADS, else one per core)")
 
     def error(self, message):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
@@ -105,6 +114,25 @@ def size_wh(text: str):
     return (h, w)
 
 
+def seed(text: str) -> int:
+    """A random seed: an integer in ``[0, SEED_LIMIT)``, the same range for every command."""
+    v = _number(int, text, "an integer in [0, 2**29 - 1]")
+    if not 0 <= v < SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 2**29 - 1], got {text!r}")
+    return v
+
+
+def use_threads(n) -> None:
+    """Run torch's CPU ops on ``n`` threads (None: leave the count alone). Before torch is
+    imported the count goes in ``OMP_NUM_THREADS``, which OpenMP and torch read once when they
+    load (so no torch import is paid for it); after, ``torch.set_num_threads``."""
+    if n is None:
+        return
+    os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(int(n))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(int(n))
+
+
 def device(text: str) -> str:
     """``auto``, ``cpu``, ``cuda`` or ``cuda:N``; a CUDA device must exist in this build."""
     name = str(text).strip().lower()
@@ -133,6 +161,70 @@ def existing_path(text: str) -> str:
     return text
 
 
+def capture_folder(flag: str, path: str) -> str:
+    """The folder of an OmniMVS-format capture given as the folder or its ``config.yaml``;
+    ``CommandError`` naming ``flag`` when it does not exist or holds no ``config.yaml``."""
+    if not os.path.exists(path):
+        raise CommandError(f"{flag}: {path}: no such file or folder")
+    root = os.path.dirname(os.path.abspath(path)) if os.path.isfile(path) else path
+    if not os.path.isfile(os.path.join(root, "config.yaml")):
+        raise CommandError(f"{flag}: {root} has no config.yaml (an OmniMVS-format capture needs one)")
+    return root
+
+
+def output_folder(flag: str, path: str) -> str:
+    """Check, before any work, that ``path`` is a folder the command can write into or create:
+    ``CommandError`` naming ``flag`` otherwise (an existing file, a parent that is a file, a
+    folder without write permission). Creates nothing."""
+    if not str(path).strip():
+        raise CommandError(f"{flag}: expected a folder name, got {path!r}")
+    if os.path.exists(path):
+        if not os.path.isdir(path):
+            raise CommandError(f"{flag}: {path} exists and is not a folder")
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise CommandError(f"{flag}: {path}: no permission to write in this folder")
+        return path
+    parent = os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise CommandError(f"{flag}: {path} cannot be created: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise CommandError(f"{flag}: {path} cannot be created: no permission to write in {parent}")
+    return path
+
+
+def frames_text(frames) -> str:
+    """``[1, 2, 3, 7]`` -> ``"1-3, 7"``; long lists keep their first and last runs."""
+    runs = []
+    for f in frames:
+        if runs and f == runs[-1][1] + 1:
+            runs[-1][1] = f
+        else:
+            runs.append([f, f])
+    parts = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs]
+    if len(parts) > 8:
+        parts = parts[:4] + [f"... ({len(frames)} frames in all)"] + parts[-2:]
+    return ", ".join(parts)
+
+
+def pick_frames(flag: str, have, wanted) -> list:
+    """Positions in ``have`` (a capture's frame numbers) of the frames ``wanted`` (None: every
+    frame); ``CommandError`` naming ``flag``, the frames that are missing and the frames the
+    capture has otherwise."""
+    have = list(have)
+    if wanted is None:
+        return list(range(len(have)))
+    where = {f: i for i, f in enumerate(have)}
+    absent = [f for f in wanted if f not in where]
+    if absent:
+        missing = (f"frame {absent[0]} is" if len(absent) == 1 else
+                   f"frames {', '.join(str(f) for f in absent)} are")
+        raise CommandError(f"{flag}: {missing} not in the capture (it has frame{'s' if len(have) != 1 else ''} "
+                           f"{frames_text(have)})")
+    return [where[f] for f in wanted]
+
+
 def resolve_device(name: str):
     """``auto`` -> cuda when available, else cpu, as a ``torch.device``."""
     import torch
@@ -145,7 +237,10 @@ def resolve_device(name: str):
 def run(prog: str, fn, *args) -> int:
     """``fn(*args)`` with the errors a user can cause as one line on stderr: exit status 2 for
     bad input (a :class:`CommandError`, a missing file, a bad value), 1 for anything else (the
-    line names the exception; ``FASTSWEEP_TRACEBACK=1`` prints the traceback)."""
+    line names the exception; ``FASTSWEEP_TRACEBACK=1`` prints the traceback). A parsed
+    namespace first in ``args`` has its ``--threads`` applied (:func:`use_threads`) before ``fn``."""
+    if args and isinstance(args[0], argparse.Namespace):
+        use_threads(getattr(args[0], "threads", None))
     try:
         rc = fn(*args)
         return 0 if rc is None else int(rc)

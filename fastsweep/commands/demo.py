@@ -9,11 +9,16 @@ import os
 import sys
 import time
 
-from .args import ArgumentParser, CommandError, device, positive_float, positive_int, run, size_wh
+from .args import (ArgumentParser, CommandError, capture_folder, device, output_folder, pick_frames, positive_float, positive_int,
+                   run, seed, size_wh)
 
 __all__ = ["build_parser", "main"]
 
 PROG = "fastsweep demo"
+# --help's text: the module docstring's first paragraph without its Sphinx roles
+DESCRIPTION = ("The classical (training-free) omnidirectional plane sweep on the embedded synthetic scene or an "
+               "OmniMVS-format capture (--data), with the paper's measures against the exact ground truth and PNGs "
+               "to look at; --model runs a trained network instead, with the same pictures and measures.")
 
 
 class Progress:
@@ -36,15 +41,16 @@ class Progress:
 
 
 def build_parser() -> ArgumentParser:
-    ap = ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0].replace("``", ""))
+    ap = ArgumentParser(prog=PROG, description=DESCRIPTION)
     ap.add_argument("--data", metavar="DIR", help="an OmniMVS-format capture (folder with config.yaml and images)")
-    ap.add_argument("--frame", type=int, default=None, help="frame number of --data (default: the config's first)")
+    ap.add_argument("--frame", type=int, default=None, help="frame number of --data (default: the capture's first)")
     ap.add_argument("--size", type=size_wh, default="320x80", metavar="WxH",
                     help="output panorama width x height (the paper: 640x160)")
-    ap.add_argument("--num-indices", type=positive_int, default=64, metavar="D", help="inverse-depth hypotheses")
+    ap.add_argument("--num-indices", type=positive_int, default=64, metavar="D",
+                    help="inverse-depth hypotheses (at least 2)")
     ap.add_argument("--scale", type=positive_float, default=0.5,
-                    help="image scale of the synthetic rig (1: 768x800 images)")
-    ap.add_argument("--seed", type=int, default=0, help="synthetic scene seed")
+                    help="image scale of the synthetic rig (1: 800x768 images)")
+    ap.add_argument("--seed", type=seed, default=0, help="synthetic scene seed, 0 to 2**29 - 1")
     ap.add_argument("--device", type=device, default="cpu", help="cpu, cuda, cuda:N or auto")
     ap.add_argument("--out", default="demo_out", metavar="DIR", help="folder for the PNGs")
     ap.add_argument("--model", nargs="?", const="omnimvs_c4_synthetic", default=None, metavar="CKPT",
@@ -81,53 +87,53 @@ def _print_measures(res: dict, gt, D: int) -> None:
               f"median {e['median']:.1f} deg, {e['under11.25']:.1f}% within 11.25 deg")
 
 
-def _capture_config(path: str) -> str:
-    cfg = os.path.join(path, "config.yaml") if os.path.isdir(path) else path
-    if not os.path.exists(path):
-        raise CommandError(f"--data: {path}: no such file or folder")
-    if not os.path.isfile(cfg):
-        raise CommandError(f"--data: {path} has no config.yaml (an OmniMVS-format capture needs one)")
-    return cfg
-
-
-def _capture_frame(cfg: str, frame):
-    """``(rig, images (K, h, w, 3) in [0, 1], valid masks (K, h, w))`` of a capture's frame."""
+def _capture_frame(root: str, frame):
+    """``(rig, images (K, h, w, 3) float32 in [0, 1], valid masks (K, h, w) bool, frame number)``
+    of a capture's frame (``None``: its first), refused by ``--frame`` when the capture lacks it
+    (as predict's ``--frames``)."""
     import torch
 
     from ..cameras import Rig, load_omnimvs_images
+    from ..data import OmniMVSDataset
 
-    rig = Rig.from_omnimvs_config(cfg)
+    rig = Rig.from_omnimvs_config(os.path.join(root, "config.yaml"))
+    # the frames the capture has, listed as predict lists them (a config without a min depth
+    # still lists: the demo's default 0.5 m only names the sweep's nearest sphere)
+    have = OmniMVSDataset(root, split=None, min_depth=rig.min_depth or 0.5).frames
+    frame = have[pick_frames("--frame", have, None if frame is None else [frame])[0]]
     imgs = load_omnimvs_images(rig, frame)
     images = torch.stack([torch.from_numpy(im).float() / 255 for im in imgs])
     masks = rig.valid_masks()
-    return rig, images * masks[..., None], masks
+    return rig, images * masks[..., None], masks, frame
 
 
-def _classical(args) -> int:
+def _fisheye_text(images) -> str:
+    """``images (K, h, w, ...)`` as a person reads them: ``4 fisheye images of 400x384`` (W x H)."""
+    return f"{images.shape[0]} fisheye images of {images.shape[2]}x{images.shape[1]}"
+
+
+def _classical(args, root) -> int:
     from .. import synthetic
     from ..classical import STEPS, classical_sweep
     from ..pictures import write_pictures
 
     H, W = args.size
     D = args.num_indices
-    if D < 2:
-        raise CommandError(f"--num-indices: expected at least 2 hypotheses, got {D}")
     t0 = time.time()
     progress = Progress(len(STEPS) + 1, args.quiet)
     gt = None
-    if args.data:
-        cfg = _capture_config(args.data)
-        rig, images, masks = _capture_frame(cfg, args.frame)
+    if root is not None:
+        rig, images, masks, number = _capture_frame(root, args.frame)
         if rig.min_depth is None:
             rig.min_depth = 0.5
         progress.step(f"loaded {len(rig)} images")
-        source = f"{cfg} (no ground truth)"
+        source = f"{root} frame {number} ({_fisheye_text(images)}, no ground truth)"
     else:
         frame = synthetic.make_frame(args.seed, scale=args.scale)
         rig, images, masks = frame.rig, frame.images, frame.masks
         gt = synthetic.ground_truth(frame.scene, H, W, D, rig.min_depth)
         progress.step("rendered the synthetic scene")
-        source = f"synthetic scene seed {args.seed} ({len(rig)} x {images.shape[1]}x{images.shape[2]} fisheye)"
+        source = f"synthetic scene seed {args.seed} ({_fisheye_text(images)})"
     res = classical_sweep(rig, images, masks, H, W, D, device=args.device, progress=progress.step)
     files = write_pictures(args.out, images, res, D, gt, q_max=1 / rig.min_depth, rig=rig)
     print(f"{PROG}: {source}; output {W}x{H}, D={D}, stride {res['stride']}, device {args.device}, "
@@ -137,7 +143,7 @@ def _classical(args) -> int:
     return 0
 
 
-def _network(args) -> int:
+def _network(args, root, path) -> int:
     from types import SimpleNamespace
 
     import torch
@@ -145,31 +151,28 @@ def _network(args) -> int:
     from .. import synthetic
     from ..checkpoint import load_model
     from ..inference import bind_network, capture_scale, predict_frame, resize_frame, stitch_panorama
-    from ..models import resolve_checkpoint
     from ..pictures import write_pictures
 
     t0 = time.time()
     dev = torch.device(args.device)
-    cfg = _capture_config(args.data) if args.data else None
-    path = resolve_checkpoint(args.model)
     net, _ = load_model(path, map_location=dev)
     H, W = net.size
     D = net.num_indices
     gt = None
-    if cfg is not None:
-        capture, images, masks = _capture_frame(cfg, args.frame)
+    if root is not None:
+        capture, images, masks, number = _capture_frame(root, args.frame)
         scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, capture)
         rig = capture.scaled(scale)
         sample = resize_frame({"images": images.permute(0, 3, 1, 2), "masks": ~masks}, rig, scale)
         net = bind_network(net, rig, min_depth=capture.min_depth if capture.min_depth is not None else net.min_depth)
-        source = f"{cfg} (no ground truth; images x{scale:.3g})"
+        source = f"{root} frame {number} ({_fisheye_text(images)} resized x{scale:.3g}, no ground truth)"
     else:
         scene = synthetic.random_scene(args.seed)
         rig = net.rig  # the images the network was trained on: its own rig
         ims, valid = synthetic.render(scene, rig)
         sample = {"images": ims.permute(0, 3, 1, 2), "masks": ~valid}
         gt = synthetic.ground_truth(scene, H, W, D, net.min_depth, net.phi_max_deg)
-        source = f"synthetic scene seed {args.seed} ({len(rig)} x {ims.shape[1]}x{ims.shape[2]} fisheye: the model's rig)"
+        source = f"synthetic scene seed {args.seed} ({_fisheye_text(ims)}: the model's rig)"
     net = net.to(dev).eval()
     pred = predict_frame(net, sample["images"], sample["masks"])
     images = sample["images"].permute(0, 2, 3, 1)
@@ -188,12 +191,19 @@ def _network(args) -> int:
 
 
 def demo_command(args) -> int:
+    from ..models import resolve_checkpoint  # no torch: a shipped name is checked from its metadata
     from .args import resolve_device
 
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise CommandError(f"--out: {args.out} exists and is not a folder")
+    # every check that needs no torch first: a mistake answers at once, not after torch's import
+    output_folder("--out", args.out)
+    root = capture_folder("--data", args.data) if args.data else None
+    if args.frame is not None and root is None:
+        raise CommandError("--frame: picks a frame of a capture; give the capture with --data")
+    path = resolve_checkpoint(args.model) if args.model else None
+    if path is None and args.num_indices < 2:
+        raise CommandError(f"--num-indices: expected at least 2 hypotheses, got {args.num_indices}")
     args.device = str(resolve_device(args.device))
-    return _network(args) if args.model else _classical(args)
+    return _network(args, root, path) if path else _classical(args, root)
 
 
 def main(argv=None) -> int:

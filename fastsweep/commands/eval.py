@@ -90,12 +90,12 @@ def _check_args(args):
         raise CommandError("--paper-frames: the paper's frames replace the split; give --split or --paper-frames")
     if (args.compare_loss or args.fine_tuned) and args.compare is None:
         raise CommandError("--compare-loss / --fine-tuned: only with --compare paper")
-    from ..protocol import paper_frames
-
     for root in args.data:
         if not os.path.isdir(root):
             raise CommandError(f"--data: {root}: no such folder")
         if args.paper_frames:
+            from ..protocol import paper_frames  # imports torch: only when there is a name to look up
+
             try:
                 paper_frames(os.path.basename(os.path.normpath(root)))
             except ValueError as e:
@@ -192,17 +192,19 @@ def _paper_config(args, net, ckpt):
 def evaluate_command(args) -> int:
     import json
 
+    from ..models import resolve_checkpoint  # no torch: the argument checks answer at once
+
+    _check_args(args)
+    path = resolve_checkpoint(args.checkpoint)
+
     from ..checkpoint import load_model
     from ..evaluate import (evaluate_classical, evaluate_network, format_paper_tables, format_table, json_safe,
                             overall, paper_rows)
-    from ..models import resolve_checkpoint
     from ..protocol import PROTOCOLS
     from .args import resolve_device
 
-    _check_args(args)
     protocol = PROTOCOLS[args.protocol].with_frames("paper" if args.paper_frames else "test")
     dev = resolve_device(args.device)
-    path = resolve_checkpoint(args.checkpoint)
     net, ckpt = load_model(path, map_location=dev, ops=args.ops)
     config = _paper_config(args, net, ckpt) if args.compare else None
     # every dataset's files are checked before any frame is evaluated

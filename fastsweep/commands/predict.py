@@ -18,7 +18,8 @@ import os
 import re
 from typing import Optional
 
-from .args import ArgumentParser, CommandError, add_network_options, positive_float, probability, run
+from .args import (ArgumentParser, add_network_options, capture_folder, output_folder, pick_frames, positive_float,
+                   probability, run)
 
 __all__ = ["build_parser", "parse_frames", "main"]
 
@@ -74,46 +75,31 @@ def build_parser() -> ArgumentParser:
     return ap
 
 
-def _capture(path: str) -> str:
-    root = os.path.dirname(os.path.abspath(path)) if os.path.isfile(path) else path
-    if not os.path.isdir(root):
-        raise CommandError(f"--data: {path}: no such folder")
-    if not os.path.isfile(os.path.join(root, "config.yaml")):
-        raise CommandError(f"--data: {root} has no config.yaml (an OmniMVS-format capture needs one)")
-    return root
-
-
 def predict_command(args) -> int:
     import json
     import time
+
+    from ..models import resolve_checkpoint  # no torch: the checks below answer at once
+
+    frames = parse_frames(args.frames)
+    path = resolve_checkpoint(args.checkpoint)
+    root = capture_folder("--data", args.data)
+    output_folder("--out", args.out)
 
     from .. import data
     from ..cameras import Rig
     from ..checkpoint import load_model
     from ..export import write_frame
     from ..inference import bind_network, capture_scale, predict_frame, resize_frame, stitch_panorama
-    from ..models import resolve_checkpoint
     from .args import resolve_device
 
-    frames = parse_frames(args.frames)
-    path = resolve_checkpoint(args.checkpoint)
-    root = _capture(args.data)
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise CommandError(f"--out: {args.out} exists and is not a folder")
     dev = resolve_device(args.device)
     net, ckpt = load_model(path, map_location=dev, ops=args.ops)
     md_config = Rig.from_omnimvs_config(os.path.join(root, "config.yaml")).min_depth
     md = args.min_depth if args.min_depth is not None else (md_config if md_config is not None else net.min_depth)
     ds = data.OmniMVSDataset(root, size=net.size, num_indices=net.num_indices, split=None, min_depth=md,
                              require_gt=False, phi_max_deg=net.phi_max_deg)
-    if frames is None:
-        positions = list(range(len(ds)))
-    else:
-        where = {f: i for i, f in enumerate(ds.frames)}
-        absent = [f for f in frames if f not in where]
-        if absent:
-            raise CommandError(f"--frames: {absent} not in the capture (it has frames {ds.frames[0]}..{ds.frames[-1]})")
-        positions = [where[f] for f in frames]
+    positions = pick_frames("--frames", ds.frames, frames)
     scale = args.image_scale if args.image_scale is not None else capture_scale(net.rig, ds.rig)
     rig = ds.rig.scaled(scale)
     net = bind_network(net, rig, min_depth=ds.min_depth).to(dev).eval()

@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 from .args import (ArgumentParser, device, nonnegative_float, nonnegative_int, positive_float, positive_int, run,
-                   size_wh)
+                   seed, size_wh)
 
 __all__ = ["build_parser", "config_from_args", "main"]
 
@@ -54,7 +54,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--split", default="train", help="split of --data to train on ('none': every frame)")
     p.add_argument("--min-depth", type=positive_float, default=None, metavar="M",
                    help="nearest sphere in metres (default: the rig's)")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="scene seeds and initial weights")
+    p.add_argument("--seed", type=seed, default=0, help="scene seeds and initial weights, 0 to 2**29 - 1")
     p.add_argument("--scene-pool", type=positive_int, default=None, metavar="N",
                    help="cycle through N training scenes (1: overfit one; default: a fresh scene every time)")
     p.add_argument("--val-scenes", type=nonnegative_int, default=8, help="held-out scenes (or test frames); 0: none")

@@ -280,7 +280,8 @@ class OmniMVSDataset(torch.utils.data.Dataset):
                 raise FileNotFoundError(f"{p}: image of camera {cid}, frame {frame} could not be read")
             want = tuple(self.rig.cameras[k].image_size)
             if img.shape[:2] != want:
-                raise ValueError(f"{p}: image is {img.shape[0]}x{img.shape[1]} (h x w), the config says {want}")
+                raise ValueError(f"{p}: image is {img.shape[1]}x{img.shape[0]} (W x H), the config says "
+                                 f"{want[1]}x{want[0]}")
             imgs.append(torch.from_numpy(cv2.cvtColor(img, cv2.COLOR_BGR2RGB)))
         return torch.stack(imgs).permute(0, 3, 1, 2).float().div_(255.0)
 

@@ -90,10 +90,12 @@ def model_info(name: str = DEFAULT, folder: str = FOLDER) -> ModelInfo:
     meta_path = os.path.join(folder, f"{name}.json")
     if not os.path.isfile(meta_path):
         have = list_models(folder)
+        # the model's name first: the metadata path is the package's inside, not what was typed
+        where = "" if os.path.abspath(folder) == FOLDER else f" in {folder}"
         raise FileNotFoundError(
-            f"{meta_path}: no shipped model {name!r} (its metadata file is missing); "
-            + (f"shipped models: {', '.join(have)}" if have else "no model is installed in fastsweep/models/ yet "
-               "(train one with `fastsweep train` and install it with `python -m fastsweep.models package`)"))
+            f"no shipped model {name!r}{where} "
+            + (f"(shipped models: {', '.join(have)})" if have else "(no model is installed in fastsweep/models/ yet: "
+               "train one with `fastsweep train` and install it with `python -m fastsweep.models package`)"))
     with open(meta_path) as fh:
         meta = json.load(fh)
     for key in ("name", "file"):

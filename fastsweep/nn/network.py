@@ -269,8 +269,8 @@ class OmniMVSNet(nn.Module):
             raise ValueError(f"num_indices: expected a positive multiple of 32 (D/2 spheres, halved four more "
                              f"times by the hourglass), got {num_indices}")
         if H < 32 or W < 32 or H % 32 or W % 32:
-            raise ValueError(f"size: expected (H, W) multiples of 32 (the hourglass's deepest level is at 1/32), "
-                             f"got {tuple(size)}")
+            raise ValueError(f"size: expected a width and height that are multiples of 32 (the hourglass's deepest "
+                             f"level is at 1/32), got {W}x{H} (W x H, as --size takes it; size=(H, W) = {(H, W)})")
         if C < 1:
             raise ValueError(f"base_channels: expected a positive integer, got {base_channels}")
         if min_depth is None:
