@@ -47,7 +47,7 @@ __all__ = ["colourise", "map_panel", "rgb_panel", "normals_panel", "stack_panels
            "frame_panels", "plot_curves", "curves_figure", "training_figures", "training_plots", "ColourScale",
            "inverse_depth_scale", "error_scale", "confidence_scale", "entropy_scale", "depth_ticks",
            "azimuth_ticks", "elevation_ticks", "normal_colours", "normal_key", "auto_zoom", "NAN_COLOUR",
-           "inputs_picture", "camera_labels"]
+           "inputs_picture", "camera_labels", "sheet_zoom"]
 
 NAN_COLOUR = (0.78, 0.78, 0.78)  # RGB of pixels without a value (no estimate, no ground truth)
 DPI = 100
@@ -57,6 +57,10 @@ TITLE_PT, LABEL_PT, TICK_PT = 15, 12, 11
 LEFT_PX, BOTTOM_PX, RIGHT_PX, TOP_PAD_PX, TITLE_LINE_PX = 92, 66, 200, 12, 26
 BAR_GAP_PX, BAR_W_PX = 18, 22  # the colour bar: its distance from the map, its width
 MIN_MAP_PX = 1024  # a map is enlarged by an integer factor to at least this width (and at least 2x)
+# An overview sheet (two columns of panels) is laid out to about slide width, so that its text,
+# set in the points above, reads at that size when the sheet fills a slide: a sheet of the
+# panels at MIN_MAP_PX would be 3000+ px wide, its text a third of its size on the slide.
+SHEET_PX = 1920
 SERIES_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"]
 
 
@@ -218,6 +222,14 @@ def elevation_ticks(H: int, phi_max_deg: float = 45.0, step_deg: Optional[float]
 def auto_zoom(W: int) -> int:
     """The integer enlargement of a ``W``-wide map: at least 2, and enough for ``MIN_MAP_PX``."""
     return max(2, math.ceil(MIN_MAP_PX / max(int(W), 1)))
+
+
+def sheet_zoom(W: int) -> int:
+    """The integer enlargement of a ``W``-wide map in an overview sheet: the largest whose two
+    columns of panels (the map, its axes and its bar or key) fit in ``SHEET_PX``; at least 1
+    (a map wider than that keeps its pixels and the sheet grows past slide width)."""
+    room = (SHEET_PX - 8) // 2 - LEFT_PX - RIGHT_PX  # one column's map; 8 px between the columns
+    return max(1, room // max(int(W), 1))
 
 
 # -- figures ------------------------------------------------------------------------------------
@@ -499,33 +511,45 @@ def write_pictures(out_dir: str, images: torch.Tensor, res: dict, D: int, gt: di
     conf = out.confidence[0].detach().cpu().numpy()
     ent = out.entropy[0].detach().cpu().numpy()
     pano = res["panorama"].detach().permute(1, 2, 0).cpu().numpy()
-    kw = dict(phi_max_deg=phi_max_deg, zoom=zoom)
     depth = inverse_depth_scale(q_max)
-    panels = {
-        "panorama.png": rgb_panel(pano, "stitched panorama (the cameras resampled at the estimated depth)", **kw),
-        "inverse_depth.png": _scale_panel(inv, "inverse depth (estimated)", depth, **kw),
-    }
+    maps = {"panorama.png": (rgb_panel, pano, "stitched panorama (the cameras resampled at the estimated depth)"),
+            "inverse_depth.png": (_scale_panel, inv, "inverse depth (estimated)", depth)}
     if gt is not None:
         g = np.where(gt["valid"].numpy(), gt["index"].double().numpy() * unit, np.nan)
         err = metrics.percent_error(out.index[0].detach().cpu(), gt["index"], D).numpy()
         err = np.where(gt["valid"].numpy(), err, np.nan)
-        panels["gt_inverse_depth.png"] = _scale_panel(g, "inverse depth (ground truth)", depth, **kw)
-        panels["error.png"] = _scale_panel(err, "index error ε = 100/D·|d̂ − d*|", error_scale(), **kw)
-    panels["confidence.png"] = _scale_panel(conf, "confidence ĉ", confidence_scale(), **kw)
-    panels["entropy.png"] = _scale_panel(ent, f"entropy ĥ of the index distribution (D = {D})", entropy_scale(D), **kw)
+        maps["gt_inverse_depth.png"] = (_scale_panel, g, "inverse depth (ground truth)", depth)
+        maps["error.png"] = (_scale_panel, err, "index error ε = 100/D·|d̂ − d*|", error_scale())
+    maps["confidence.png"] = (_scale_panel, conf, "confidence ĉ", confidence_scale())
+    maps["entropy.png"] = (_scale_panel, ent, f"entropy ĥ of the index distribution (D = {D})", entropy_scale(D))
     if res.get("normals") is not None:
         n = res["normals"].detach().permute(1, 2, 0).cpu().numpy()
-        panels["normals.png"] = normals_panel(n, f"normals ({res.get('normals_source', 'predicted')})", **kw)
+        maps["normals.png"] = (normals_panel, n, f"normals ({res.get('normals_source', 'predicted')})")
     if gt is not None:
-        panels["gt_normals.png"] = normals_panel(gt["normals"].permute(1, 2, 0).numpy(), "normals (ground truth)",
-                                                 **kw)
-    for name, p in panels.items():
-        save(name, p)
+        maps["gt_normals.png"] = (normals_panel, gt["normals"].permute(1, 2, 0).numpy(), "normals (ground truth)")
     # two columns, estimate beside what it is judged by: panorama | error, estimate | truth, ĉ | ĥ, …
     order = ["panorama.png", "error.png", "inverse_depth.png", "gt_inverse_depth.png", "confidence.png",
              "entropy.png", "normals.png", "gt_normals.png"]
-    save("overview.png", stack_panels([panels[k] for k in order if k in panels], columns=2))
+    panels, sheet = _draw_panels(maps, [k for k in order if k in maps], inv.shape[1], phi_max_deg, zoom)
+    for name, p in panels.items():
+        save(name, p)
+    save("overview.png", sheet)
     return written
+
+
+def _draw_panels(maps: dict, order: list, W: int, phi_max_deg: float, zoom: Optional[int]):
+    """``maps = {file name: (panel function, map, title, *its scale)}`` drawn as panels at
+    ``zoom`` (None: :func:`auto_zoom`), and the overview sheet of those in ``order`` in two
+    columns, its panels drawn again at :func:`sheet_zoom` where that differs: ``(panels,
+    sheet)``, BGR uint8 images."""
+    def draw(z):
+        return {name: fn(x, title, *scale, phi_max_deg=phi_max_deg, zoom=z)
+                for name, (fn, x, title, *scale) in maps.items()}
+
+    panels = draw(zoom)
+    z = sheet_zoom(W)
+    small = panels if z == (auto_zoom(W) if zoom is None else zoom) else draw(z)
+    return panels, stack_panels([small[k] for k in order], columns=2)
 
 
 def frame_panels(pred: dict, panorama: torch.Tensor, q_max: float, *, phi_max_deg: float = 45.0,
@@ -538,17 +562,16 @@ def frame_panels(pred: dict, panorama: torch.Tensor, q_max: float, *, phi_max_de
     conf = pred["confidence"].detach().cpu().numpy()
     normals = pred["normals"].detach().permute(1, 2, 0).cpu().numpy()
     pano = panorama.detach().permute(1, 2, 0).cpu().numpy()
-    src = "normal head" if pred["normals_source"] == "head" else "11x11 plane fit"
-    kw = dict(phi_max_deg=phi_max_deg, zoom=zoom)
-    panels = {
-        "panorama.png": rgb_panel(pano, "panorama (the cameras resampled at the predicted depth)", **kw),
-        "inverse_depth.png": _scale_panel(inv, "inverse depth (predicted)", inverse_depth_scale(q_max), **kw),
-        "confidence.png": _scale_panel(conf, "confidence ĉ", confidence_scale(), **kw),
-        "normals.png": normals_panel(normals, f"normals ({src})", **kw),
+    src = "normal head" if pred["normals_source"] == "head" else "11×11 plane fit"
+    maps = {
+        "panorama.png": (rgb_panel, pano, "panorama (the cameras resampled at the predicted depth)"),
+        "inverse_depth.png": (_scale_panel, inv, "inverse depth (predicted)", inverse_depth_scale(q_max)),
+        "confidence.png": (_scale_panel, conf, "confidence ĉ", confidence_scale()),
+        "normals.png": (normals_panel, normals, f"normals ({src})"),
     }
     order = ["panorama.png", "confidence.png", "inverse_depth.png", "normals.png"]
-    panels["overview.png"] = stack_panels([panels[k] for k in order], columns=2)
-    return panels
+    panels, sheet = _draw_panels(maps, order, inv.shape[1], phi_max_deg, zoom)
+    return {**panels, "overview.png": sheet}
 
 
 # -- curves -------------------------------------------------------------------------------------

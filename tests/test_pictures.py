@@ -317,3 +317,45 @@ def test_inputs_are_labelled_with_camera_and_size():
     pic = P.inputs_picture(ims, ["cam 0", "cam 1", "cam 2"])
     assert pic.shape[0] >= 2 * 40 and pic.shape[1] >= 2 * 50
     assert ((pic == 128).all(-1)).sum() >= 3 * (2 * 40) * (2 * 50)  # the three images, small ones enlarged
+
+
+# -- overview sheets and the docs' pictures ------------------------------------------------------
+def _predict_inputs(H, W):
+    n = torch.zeros(3, H, W)
+    n[2] = -1
+    pred = {"inverse_depth": torch.full((H, W), 0.5), "confidence": torch.full((H, W), 0.3), "normals": n,
+            "normals_source": "head"}
+    return pred, torch.rand(3, H, W, generator=torch.Generator().manual_seed(0))
+
+
+@pytest.mark.parametrize("H,W", [(80, 320), (160, 640)])
+def test_overview_sheets_are_about_slide_width_and_the_panels_keep_their_size(H, W):
+    """A sheet of two columns of panels at their own zoom was 3000+ px wide, its text a third of
+    its size when the sheet fills a slide; the sheet's panels are drawn again at sheet_zoom so
+    it fits SHEET_PX, while each panel's own file keeps auto_zoom."""
+    panels = P.frame_panels(*_predict_inputs(H, W), 2.0)
+    z = P.sheet_zoom(W)
+    assert panels["confidence.png"].shape[1] == P.LEFT_PX + P.auto_zoom(W) * W + P.RIGHT_PX
+    sheet = panels["overview.png"]
+    assert sheet.shape[1] == 2 * (P.LEFT_PX + z * W + P.RIGHT_PX) + 8  # both columns at the sheet's zoom
+    assert 0.6 * P.SHEET_PX <= sheet.shape[1] <= P.SHEET_PX
+
+
+def test_the_docs_pictures_are_laid_out_as_the_commands_write_them(tmp_path):
+    """docs/demo_overview.png is the demo's overview.png (320x80 with ground truth, no estimated
+    normals) and docs/predict_overview.png predict's (the shipped model's 256x64): the sheets
+    the functions the commands call draw now have their sizes. Every docs picture is under
+    300 kB (they travel in the repository)."""
+    import pathlib
+
+    docs = pathlib.Path(__file__).resolve().parents[1] / "docs"
+    H, W, D = 80, 320, 64
+    res, gt = _demo_inputs(H, W, D, 0.5)
+    del res["normals"]  # the classical sweep estimates none; the ground truth has them
+    files = P.write_pictures(str(tmp_path), torch.rand(4, 24, 25, 3), res, D, gt, q_max=1.0)
+    demo = cv2.imread(next(f for f in files if f.endswith("overview.png")))
+    assert cv2.imread(str(docs / "demo_overview.png")).shape == demo.shape
+    predict = P.frame_panels(*_predict_inputs(64, 256), 1.0)["overview.png"]
+    assert cv2.imread(str(docs / "predict_overview.png")).shape == predict.shape
+    for png in docs.glob("*.png"):
+        assert png.stat().st_size < 300_000, f"{png.name}: {png.stat().st_size} bytes"
