@@ -1,15 +1,13 @@
-"""Every Python block of the README runs as pasted (on the CPU: lines marked ``# CUDA only`` are
-left out when there is no GPU), so the snippets a newcomer copies stay true."""
+"""Every Python block of the README runs exactly as pasted, whatever the machine (a block picks
+its own device), so the snippets a newcomer copies stay true."""
 
 import pathlib
 import re
 
 import pytest
-import torch
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 BLOCKS = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), flags=re.S)
-GPU_MARK = "# CUDA only"
 
 
 def test_the_readme_has_python_blocks():
@@ -21,8 +19,6 @@ def test_readme_block_runs_as_pasted(i, tmp_path, monkeypatch):
     code = BLOCKS[i]
     if "/shared/data/" in code and not (ROOT.parent / "shared" / "data").exists():
         pytest.skip("the block reads the shared captures (../shared absent)")
-    if not torch.cuda.is_available():
-        code = "\n".join(line for line in code.splitlines() if GPU_MARK not in line)
     monkeypatch.chdir(ROOT)  # the README's relative paths are the checkout's
     monkeypatch.setenv("FASTSWEEP_README_TMP", str(tmp_path))
     exec(compile(code, f"README.md python block {i}", "exec"), {"__name__": "__readme__"})
