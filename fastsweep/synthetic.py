@@ -10,7 +10,7 @@ from a fixed light), so a point has the same colour in every camera that sees it
 model's exact unprojection (no rasteriser approximation); :func:`ground_truth` casts the
 equirect rays from the rig centre and returns the inverse-depth index map and the normals (SPEC
 §1 grid). The default rig reproduces the OmniMVS synthetic rig's geometry: four 220° OCam
-cameras of 768×800 with the poses of the public ``sunny`` config (0.6 m from the centre,
+cameras of 800×768 (W × H) with the poses of the public ``sunny`` config (0.6 m from the centre,
 looking out along ±x and ±z).
 """
 
@@ -46,7 +46,7 @@ def _equidistant_ocam(f: float, h: int, w: int, max_fov: float = 220.0) -> OCamM
 
 
 def default_rig(scale: float = 1.0, min_depth: float = 1.0) -> Rig:
-    """Four 220° cameras of ``768·scale × 800·scale`` with the OmniMVS synthetic rig's poses.
+    """Four 220° cameras of ``800·scale × 768·scale`` (W × H) with the OmniMVS synthetic rig's poses.
 
     ``scale`` < 1 renders smaller images of the same lenses (for quick demos and tests).
     """
