@@ -38,9 +38,8 @@ def _files(tmp_path):
     run = tmp_path / "old_run"
     run.mkdir()
     (run / "metrics.jsonl").write_text(json.dumps({"kind": "train", "step": 1, "loss": 1.0}) + "\n")
-    return {"DIR": str(folder), "TEXT": str(text), "RUN": str(run), "MISSING": str(tmp_path / "missing"),
-            "SUNNY": str(SAMPLES / "sunny_single"), "OUT": str(tmp_path / "out"),
-            "UNDER_FILE": str(text / "out")}
+    return {"DIR": str(folder), "TEXT": str(text), "UNDER_TEXT": str(text / "run"), "RUN": str(run), "MISSING": str(tmp_path / "missing"),
+            "SUNNY": str(SAMPLES / "sunny_single"), "OUT": str(tmp_path / "out")}
 
 
 NO_CUDA = not torch.cuda.is_available()
@@ -58,7 +57,7 @@ CASES = [
     (["demo", "--model", "no_such_model"], "demo: no shipped model 'no_such_model' (shipped models: "),
     (["demo", "--model", "TEXT"], "notes.txt: not a fastsweep checkpoint"),
     (["demo", "--out", "TEXT"], "--out: "),
-    (["demo", "--out", "UNDER_FILE"], "--out: "),
+    (["demo", "--out", "UNDER_TEXT"], "--out: "),
     (["demo", "--out", ""], "--out: expected a folder name"),
     (["demo", "--seed", "-1"], "--seed: expected an integer in [0, 2**29 - 1], got '-1'"),
     (["demo", "--seed", str(2 ** 29)], "--seed: expected an integer in [0, 2**29 - 1]"),
@@ -76,7 +75,7 @@ CASES = [
     (["predict", "--data", "SUNNY", "--image-scale", "0"], "--image-scale: expected a positive number"),
     (["predict", "--data", "SUNNY", "--min-depth", "-1"], "--min-depth: expected a positive number"),
     (["predict", "--data", "SUNNY", "--out", "TEXT"], "--out: "),
-    (["predict", "--data", "SUNNY", "--out", "UNDER_FILE"], "cannot be created: "),
+    (["predict", "--data", "SUNNY", "--out", "UNDER_TEXT"], "notes.txt is a file, so "),
     (["predict", "--data", "SUNNY", "--frames", "5", "7-8"], "--frames: frames 5, 7, 8 are not in the capture "
                                                              "(it has frame 1)"),
     (["predict", "no_such_model", "--data", "SUNNY"], "predict: no shipped model 'no_such_model' (shipped models: "),
@@ -105,6 +104,14 @@ CASES = [
     (["train", "--out", "OUT", "--data", "MISSING"], "missing: dataset folder not found"),
     (["train", "--out", "OUT", "--rig", "MISSING"], "missing: rig config not found"),
     (["train", "--out", "OUT", "--data", "SUNNY", "--image-scale", "0.5"], "image_scale: not supported with data"),
+    (["train", "--out", "TEXT"], "--out: "),
+    (["train", "--out", "UNDER_TEXT"], "--out: "),
+    (["train", "--out", "RUN", "--resume", "TEXT"], "holds another training run"),
+    (["train", "--out", "OUT", "--steps", "0"], "--steps: expected a positive integer"),
+    (["train", "--out", "OUT", "--init", "MISSING"], "missing: checkpoint not found"),
+    (["train", "--out", "OUT", "--init", "TEXT"], "notes.txt: not a fastsweep checkpoint"),
+    (["train", "--out", "OUT", "--init", "no_such_model"], "no shipped model 'no_such_model'"),
+    (["train", "--out", "OUT", "--init", "TEXT", "--resume"], "not allowed with argument"),
     (["bogus"], "unknown command 'bogus'"),
 ]
 if NO_CUDA:
@@ -182,7 +189,7 @@ def _python(code: str, env_drop=(), **env):
 NO_TORCH = [
     ["--version"], ["--help"], ["demo", "--help"], ["demo", "--size", "320"], ["demo", "--num-indices", "1"],
     ["demo", "--seed", "-1"], ["demo", "--threads", "0"], ["demo", "--data", "MISSING"], ["demo", "--data", "DIR"],
-    ["demo", "--model", "no_such_model"], ["demo", "--out", "TEXT"], ["demo", "--out", "UNDER_FILE"],
+    ["demo", "--model", "no_such_model"], ["demo", "--out", "TEXT"], ["demo", "--out", "UNDER_TEXT"],
     ["demo", "--frame", "1"], ["predict"], ["predict", "--data", "MISSING"], ["predict", "--data", "DIR"],
     ["predict", "--data", "DIR", "--frames", "x"], ["predict", "no_such_model", "--data", "DIR"],
     ["eval", "--synthetic", "0"], ["eval", "--out", "DIR"], ["eval", "--data", "MISSING"], ["eval", "no_such_model"],
@@ -291,6 +298,16 @@ def test_threads_reach_torch_in_the_command(command, function, monkeypatch, tmp_
     assert seen == [1, 3]
 
 
+def test_threads_is_not_a_training_field():
+    """--threads is every command's (run() applies it): train's record of the flags given, which
+    resume and --init compare with the run's, leaves it out."""
+    from fastsweep.commands import train
+
+    argv = ["--threads", "1", "--out", "x", "--seed", "3"]
+    cfg = train.config_from_args(train.build_parser().parse_args(argv), argv)
+    assert "threads" not in cfg.given and "seed" in cfg.given
+
+
 def _torch_import_env(code_after: str) -> str:
     """Python that records the OpenMP variables at the moment torch is first imported, then runs
     ``code_after`` and prints the record as JSON."""
@@ -384,3 +401,46 @@ def test_a_missing_capture_frame_names_the_camera_folder_without_opencv_noise(ca
     with pytest.raises(FileNotFoundError, match=r"cam1/0099\.png: image of camera 1, frame 99 not found"):
         load_omnimvs_images(Rig.from_omnimvs_config(str(cfg)), 99)
     assert capfd.readouterr().err == ""
+
+
+def test_train_refuses_a_file_as_out_before_torch_loads(tmp_path):
+    """``train --out FILE`` is the likeliest mistake: answered at once, naming --out (not after
+    the set-up, as ``[Errno 17] File exists``)."""
+    import subprocess
+    import sys
+
+    text = tmp_path / "notes.txt"
+    text.write_text("not a folder\n")
+    code = ("import sys\nfrom fastsweep.cli import main\nrc = main(sys.argv[1:])\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\nsys.exit(rc)\n")
+    for out in (text, text / "run"):
+        r = subprocess.run([sys.executable, "-c", code, "train", "--out", str(out)], capture_output=True, text=True,
+                           cwd=pathlib.Path(__file__).resolve().parents[1], timeout=120)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr.strip().splitlines() == [f"fastsweep train: --out: {out} exists and is not a folder"
+                                                 if out == text else
+                                                 f"fastsweep train: --out: {text} is a file, so {out} cannot be a folder"]
+    assert text.read_text() == "not a folder\n"
+
+
+def test_train_help_shows_the_shipped_models_cpu_recipe():
+    """``train --help`` ends with a CPU-sized example: the shipped model's recipe (its
+    metadata's train_config), which the README shows too."""
+    import shlex
+
+    from fastsweep.commands import train
+    from fastsweep.models import model_info
+
+    text = train.build_parser().format_help()
+    assert "\nexamples:\n" in text
+    line = next(x for x in text.replace("\\\n", " ").splitlines() if "--device cpu" in x)
+    argv = shlex.split(line)
+    assert argv[:3] == ["OMP_NUM_THREADS=1", "fastsweep", "train"]
+    args = train.build_parser().parse_args(argv[3:])
+    recipe = model_info().recipe["train_config"]
+    for name in ("base_channels", "num_indices", "image_scale", "scene_pool", "loss", "device", "val_every",
+                 "ckpt_every", "variant", "in_channels", "batch_size", "lr", "momentum"):
+        assert getattr(args, name) == recipe[name], name
+    assert list(args.size) == recipe["size"] and args.steps == model_info().meta["step"]
+    readme = (pathlib.Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert " ".join(argv) in " ".join(readme.replace("\\\n", " ").split())

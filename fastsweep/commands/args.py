@@ -15,7 +15,8 @@ import traceback
 
 __all__ = ["CommandError", "ArgumentParser", "run", "positive_int", "nonnegative_int", "positive_float",
            "nonnegative_float", "probability", "size_wh", "seed", "use_threads", "device", "existing_dir",
-           "existing_path", "capture_folder", "output_folder", "frames_text", "pick_frames", "resolve_device", "DEBUG_ENV", "SEED_LIMIT"]
+           "existing_path", "capture_folder", "output_folder", "given_options", "frames_text", "pick_frames",
+           "resolve_device", "DEBUG_ENV", "SEED_LIMIT"]
 
 # set to 1 for the full traceback of an unexpected error
 DEBUG_ENV = "FASTSWEEP_TRACEBACK"
@@ -45,14 +46,20 @@ class _Formatter(argparse.HelpFormatter):
 class ArgumentParser(argparse.ArgumentParser):
     """argparse with one-line errors (``prog: argument --x: ...``, exit 2), the defaults in the
     help and, unless ``threads_option=False``, the ``--threads`` every command takes (:func:`run`
-    applies it)."""
+    applies it); ``examples``, a block of command lines, ends the help as written (not
+    re-wrapped)."""
 
-    def __init__(self, *args, threads_option: bool = True, **kwargs):
+    def __init__(self, *args, examples: str | None = None, threads_option: bool = True, **kwargs):
         kwargs.setdefault("formatter_class", _Formatter)
         super().__init__(*args, **kwargs)
+        self.examples = examples
         if threads_option:
             self.add_argument("--threads", type=positive_int, default=None, metavar="N",
                               help="CPU threads for torch (default: OMP_NUM_THREADS, else one per core)")
+
+    def format_help(self):
+        text = super().format_help()
+        return text + ("\nexamples:\n" + self.examples.rstrip("\n") + "\n" if self.examples else "")
 
     def error(self, message):
         self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
@@ -172,26 +179,34 @@ def capture_folder(flag: str, path: str) -> str:
     return root
 
 
-def output_folder(flag: str, path: str) -> str:
-    """Check, before any work, that ``path`` is a folder the command can write into or create:
-    ``CommandError`` naming ``flag`` otherwise (an existing file, a parent that is a file, a
-    folder without write permission). Creates nothing."""
+def output_folder(path: str, flag: str = "--out") -> str:
+    """``path`` if a folder can be made there (it is one, or nothing is there and the nearest
+    existing folder above is a folder) and written in: checked before any work, with no torch
+    import; ``CommandError`` naming ``flag`` otherwise. Creates nothing."""
     if not str(path).strip():
         raise CommandError(f"{flag}: expected a folder name, got {path!r}")
-    if os.path.exists(path):
-        if not os.path.isdir(path):
-            raise CommandError(f"{flag}: {path} exists and is not a folder")
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise CommandError(f"{flag}: {path}: no permission to write in this folder")
-        return path
-    parent = os.path.dirname(os.path.abspath(path))
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
-    if not os.path.isdir(parent):
-        raise CommandError(f"{flag}: {path} cannot be created: {parent} is a file, not a folder")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise CommandError(f"{flag}: {path} cannot be created: no permission to write in {parent}")
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise CommandError(f"{flag}: {path} exists and is not a folder")
+    above = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
+    while not os.path.exists(above):
+        above = os.path.dirname(above)
+    if not os.path.isdir(above):
+        raise CommandError(f"{flag}: {above} is a file, so {path} cannot be a folder")
+    if not os.access(above, os.W_OK | os.X_OK):
+        raise CommandError(f"{flag}: no permission to write in {above}")
     return path
+
+
+def given_options(parser: argparse.ArgumentParser, argv) -> set:
+    """The destinations that ``argv`` sets on ``parser`` (an option given with its default value
+    counts; not for ``append`` options), less ``threads``: every command's ``--threads``, which
+    :func:`run` applies and no command's own configuration holds. A namespace whose every
+    destination holds a marker is parsed into: argparse fills in defaults only where nothing is
+    set, so a marker left is an option not given."""
+    unset = object()
+    dests = vars(parser.parse_args(argv))
+    parsed = parser.parse_args(argv, namespace=argparse.Namespace(**{d: unset for d in dests}))
+    return {d for d, v in vars(parsed).items() if v is not unset} - {"threads"}
 
 
 def frames_text(frames) -> str:

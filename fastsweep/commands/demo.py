@@ -195,7 +195,7 @@ def demo_command(args) -> int:
     from .args import resolve_device
 
     # every check that needs no torch first: a mistake answers at once, not after torch's import
-    output_folder("--out", args.out)
+    output_folder(args.out)
     root = capture_folder("--data", args.data) if args.data else None
     if args.frame is not None and root is None:
         raise CommandError("--frame: picks a frame of a capture; give the capture with --data")

@@ -84,17 +84,16 @@ def predict_command(args) -> int:
     frames = parse_frames(args.frames)
     path = resolve_checkpoint(args.checkpoint)
     root = capture_folder("--data", args.data)
-    output_folder("--out", args.out)
+    output_folder(args.out)
 
     from .. import data
     from ..cameras import Rig
-    from ..checkpoint import load_model
     from ..export import write_frame
-    from ..inference import bind_network, capture_scale, predict_frame, resize_frame, stitch_panorama
+    from ..inference import bind_network, capture_scale, load_network, predict_frame, resize_frame, stitch_panorama
     from .args import resolve_device
 
     dev = resolve_device(args.device)
-    net, ckpt = load_model(path, map_location=dev, ops=args.ops)
+    net, ckpt = load_network(path, map_location=dev, ops=args.ops)
     md_config = Rig.from_omnimvs_config(os.path.join(root, "config.yaml")).min_depth
     md = args.min_depth if args.min_depth is not None else (md_config if md_config is not None else net.min_depth)
     ds = data.OmniMVSDataset(root, size=net.size, num_indices=net.num_indices, split=None, min_depth=md,
