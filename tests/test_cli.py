@@ -382,6 +382,23 @@ def test_sizes_read_width_by_height(monkeypatch, capsys):
         rig.scaled(1e-3)
 
 
+def test_help_and_model_texts_give_image_sizes_w_by_h():
+    """The embedded rig's image sizes, wherever --help or a shipped model's description names
+    them, read W x H (800x768 at scale 1), never H x W (768x800)."""
+    import importlib
+
+    from fastsweep import synthetic
+    from fastsweep.cli import COMMANDS
+    from fastsweep.models import list_models, model_info
+
+    texts = [importlib.import_module(m).build_parser().format_help() for m, _ in COMMANDS.values()]
+    texts += [str(model_info(name)) for name in list_models()]
+    for scale in (0.1, 0.25, 0.5, 1.0):
+        h, w = synthetic.default_rig(scale=scale).cameras[0].image_size
+        for text in texts:
+            assert f"{h}x{w}" not in text.replace(" ", ""), f"{h}x{w} (H x W) in: {text[:200]}"
+
+
 def test_train_size_error_names_the_flag_in_its_order(tmp_path, capsys, monkeypatch):
     import fastsweep.train.loop
 

@@ -16,7 +16,7 @@ LOSSES = ("conf", "ent", "conf+normal")  # fastsweep.train.LOSSES (not imported:
 RENAMED = {"time_budget": "time_budget_s", "no_transfer": "transfer", "no_progress": "progress"}
 
 EXAMPLES = """\
-  # on a CPU: the shipped model's recipe (C=4, D=32, 256x64 output, 4 x 192x200 images; its 670 steps took
+  # on a CPU: the shipped model's recipe (C=4, D=32, 256x64 output, 4 x 200x192 images; its 670 steps took
   # 106 min on one CPU thread). The defaults (C=8, D=96, 640x160) are the paper's, sized for a GPU
   OMP_NUM_THREADS=1 fastsweep train --out runs/c4 --base-channels 4 --num-indices 32 --size 256x64 \\
       --image-scale 0.25 --scene-pool 512 --steps 670 --val-every 100 --ckpt-every 50 --device cpu
@@ -63,7 +63,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--num-indices", type=positive_int, default=96, metavar="D", help="inverse-depth hypotheses D")
     p.add_argument("--size", type=size_wh, default="640x160", metavar="WxH", help="equirect output width x height")
     p.add_argument("--image-scale", type=positive_float, default=1.0,
-                   help="scale of the synthetic rig's images (0.5: 384x400 for the default rig)")
+                   help="scale of the synthetic rig's images (0.5: 400x384 for the default rig)")
     p.add_argument("--rig", default=None, metavar="CONFIG",
                    help="OmniMVS config.yaml of the rig to train for (default: the embedded rig)")
     p.add_argument("--data", default=None, metavar="DIR",
