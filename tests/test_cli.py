@@ -332,7 +332,8 @@ def test_the_command_line_sets_a_passive_wait_before_torch_loads(tmp_path):
     took them."""
     text = tmp_path / "notes.txt"
     text.write_text("not a checkpoint\n")
-    code = _torch_import_env(f"from fastsweep.cli import main\nmain(['demo', '--threads', '1', '--model', {str(text)!r}])")
+    code = _torch_import_env("from fastsweep.cli import main\n"
+                             f"main(['demo', '--threads', '1', '--model', {str(text)!r}])")
     rc, stdout, stderr = _python(code, env_drop=("OMP_WAIT_POLICY", "OMP_NUM_THREADS", "MKL_NUM_THREADS"),
                                  OMP_DISPLAY_ENV="VERBOSE")
     assert rc == 0, stderr

@@ -9,8 +9,8 @@ import os
 import sys
 import time
 
-from .args import (ArgumentParser, CommandError, capture_folder, device, output_folder, pick_frames, positive_float, positive_int,
-                   run, seed, size_wh)
+from .args import (ArgumentParser, CommandError, capture_folder, device, output_folder, pick_frames, positive_float,
+                   positive_int, run, seed, size_wh)
 
 __all__ = ["build_parser", "main"]
 
