@@ -148,7 +148,7 @@ class Protocol:
         ±``phi_max_deg``: as it is, centre-cropped (``taller_gt="crop"``, same width and angular
         step, OmniMVS's) or resampled by latitude, nearest (inverse depth must not blend across
         edges). The GT's latitude range follows from its shape (same angular step both ways:
-        ±45° at 160×640, ±90° at 320×640); output row y looks at latitude
+        ±45° at 640×160, ±90° at 640×320, W × H); output row y looks at latitude
         ``(y − (H−1)/2)/((H−1)/2)·φ_max`` (SPEC §1). ``where`` names the map in errors.
 
         For maps as read only, and once: a map already on an output grid whose rows are finer
@@ -167,8 +167,8 @@ class Protocol:
             return inv
         gt_phi = 180.0 * gh / gw
         if gt_phi + 1e-9 < phi_max_deg:
-            raise ValueError(f"{where}: ground truth of {gw}x{gh} (W x H) covers ±{gt_phi:g}°, less than the output's "
-                             f"±{phi_max_deg:g}°")
+            raise ValueError(f"{where}: ground truth of {gw}x{gh} (W x H) covers ±{gt_phi:g}°, less than the "
+                             f"output's ±{phi_max_deg:g}°")
         y = np.arange(H, dtype=np.float64)
         lat = (y - (H - 1) / 2) / ((H - 1) / 2) * phi_max_deg if H > 1 else np.zeros(1)
         rows = np.rint(lat / gt_phi * ((gh - 1) / 2) + (gh - 1) / 2).astype(np.int64).clip(0, gh - 1)

@@ -14,16 +14,16 @@ Ground truth, as the official OmniMVS code reads and writes it (hyu-cvlab/omnimv
 size), page 1 the float32 inverse depth in 1/m, one channel, deflate-compressed; the folder
 is named by the GT width and the file by the frame number with 5 digits whatever the images'
 format. ``cv2.imread`` reads only the first page (the thumbnail!): pages are read with
-``cv2.imreadmulti`` and the float page is taken. Sunny/Cloudy/Sunset GT covers ±45° (160×640),
-OmniThings/OmniHouse ±90° (320×640, centre-cropped to 160×640 for ±45°, as the official loader
+``cv2.imreadmulti`` and the float page is taken. Sunny/Cloudy/Sunset GT covers ±45° (640×160, W × H),
+OmniThings/OmniHouse ±90° (640×320, centre-cropped to 640×160 for ±45°, as the official loader
 does). A ``.png`` GT (uint16, ``q = value·q_max/65500``, the official quantised form) is read too.
 
 Which GT pixels count is the evaluation protocol's (:mod:`fastsweep.protocol`), not the
 loader's: a sample carries the inverse depth as read (``gt_inverse_depth``, the file's grid),
 and :func:`fastsweep.evaluate.evaluate` fits it to the output grid and decides from it. A GT
-map's latitude span follows from its shape, as the public files are made (equal steps: 160×640
-covers ±45°, 320×640 ±90°), so it fits any output size the network takes (32×64, 32×128,
-32×256, ...). The sample's ``gt_index``, ``valid`` and ``gt_normals`` are on the output grid,
+map's latitude span follows from its shape, as the public files are made (equal steps: 640×160
+covers ±45°, 640×320 ±90°), so it fits any output size the network takes (64×32, 128×32,
+256×32, ...). The sample's ``gt_index``, ``valid`` and ``gt_normals`` are on the output grid,
 from one fit of that map by the dataset's protocol (``protocol=``, default ``"omnimvs"``: GT
 index in ``[0, D]``, sky and infinite holes out) — ``valid`` is the mask the training loss
 uses, equal to the one :func:`~fastsweep.evaluate.evaluate` measures with under the same

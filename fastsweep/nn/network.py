@@ -215,7 +215,7 @@ class OmniMVSNet(nn.Module):
         rig: the K cameras (:class:`fastsweep.Rig`), one image size.
         base_channels: C (the paper: 16, 8, 4; OmniMVS's default: 32).
         num_indices: D, output inverse-depth hypotheses (the paper: 96); a multiple of 32.
-        size: ``(H, W)`` of the equirect output (the paper: 160×640); multiples of 32.
+        size: ``(H, W)`` of the equirect output (the paper: ``(160, 640)``, 640×160); multiples of 32.
         normals: build the normal head (resampling + :class:`NormalHead`). None: True for the
             paper's variant, False for ``"omnimvs"`` (OmniMVS has no normal head).
         ops: ``"fused"`` — the public ops (``fs.sweep``, ``fs.softargmax_confidence``,

@@ -53,7 +53,7 @@ class TrainConfig:
     transfer: bool = True  # False: sweep straight at half resolution (a deviation from the paper)
     num_indices: int = 96
     size: tuple = (160, 640)  # (H, W) of the equirect output
-    image_scale: float = 1.0  # synthetic rig's image scale (0.5: 384×400 images of the default rig)
+    image_scale: float = 1.0  # synthetic rig's image scale (0.5: 400×384 images of the default rig)
     rig: Optional[str] = None  # OmniMVS config.yaml of the rig to train for (synthetic data)
     data: Optional[str] = None  # OmniMVS-format dataset with ground truth instead of synthetic scenes
     split: Optional[str] = "train"  # of --data; None: every frame
