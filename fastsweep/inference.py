@@ -34,7 +34,7 @@ AMP_CHOICES = ("none", "bf16", "fp16")
 
 # What OmniMVS's own test script builds its network with (run_test_omnimvs.py, dataset.py), which
 # its weights do not record: D, the output size, the latitude span; the rig is fastsweep's default
-# rig (the OmniMVS synthetic rig's geometry) at this image scale: 768x800, the size of OmniMVS's
+# rig (the OmniMVS synthetic rig's geometry) at this image scale: 800x768 (W x H), the size of OmniMVS's
 # datasets' images, so those run at their own size as OmniMVS runs them
 OMNIMVS_DEFAULTS = {"num_indices": 192, "size": (160, 640), "phi_max_deg": 45.0, "image_scale": 1.0}
 
