@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 
 from .args import (ArgumentParser, device, given_options, nonnegative_float, nonnegative_int, output_folder,
-                   positive_float, positive_int, run, size_wh)
+                   positive_float, positive_int, run, seed, size_wh)
 
 __all__ = ["build_parser", "config_from_args", "summary", "main"]
 
@@ -16,7 +16,7 @@ LOSSES = ("conf", "ent", "conf+normal")  # fastsweep.train.LOSSES (not imported:
 RENAMED = {"time_budget": "time_budget_s", "no_transfer": "transfer", "no_progress": "progress"}
 
 EXAMPLES = """\
-  # on a CPU: the shipped model's recipe (C=4, D=32, 256x64 output, 4 x 192x200 images; its 670 steps took
+  # on a CPU: the shipped model's recipe (C=4, D=32, 256x64 output, 4 x 200x192 images; its 670 steps took
   # 106 min on one CPU thread). The defaults (C=8, D=96, 640x160) are the paper's, sized for a GPU
   OMP_NUM_THREADS=1 fastsweep train --out runs/c4 --base-channels 4 --num-indices 32 --size 256x64 \\
       --image-scale 0.25 --scene-pool 512 --steps 670 --val-every 100 --ckpt-every 50 --device cpu
@@ -63,7 +63,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--num-indices", type=positive_int, default=96, metavar="D", help="inverse-depth hypotheses D")
     p.add_argument("--size", type=size_wh, default="640x160", metavar="WxH", help="equirect output width x height")
     p.add_argument("--image-scale", type=positive_float, default=1.0,
-                   help="scale of the synthetic rig's images (0.5: 384x400 for the default rig)")
+                   help="scale of the synthetic rig's images (0.5: 400x384 for the default rig)")
     p.add_argument("--rig", default=None, metavar="CONFIG",
                    help="OmniMVS config.yaml of the rig to train for (default: the embedded rig)")
     p.add_argument("--data", default=None, metavar="DIR",
@@ -71,7 +71,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--split", default="train", help="split of --data to train on ('none': every frame)")
     p.add_argument("--min-depth", type=positive_float, default=None, metavar="M",
                    help="nearest sphere in metres (default: the rig's)")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="scene seeds and initial weights")
+    p.add_argument("--seed", type=seed, default=0, help="scene seeds and initial weights, 0 to 2**29 - 1")
     p.add_argument("--scene-pool", type=positive_int, default=None, metavar="N",
                    help="cycle through N training scenes (1: overfit one; default: a fresh scene every time)")
     p.add_argument("--val-scenes", type=nonnegative_int, default=8, help="held-out scenes (or test frames); 0: none")

@@ -215,7 +215,7 @@ class OmniMVSNet(nn.Module):
         rig: the K cameras (:class:`fastsweep.Rig`), one image size.
         base_channels: C (the paper: 16, 8, 4; OmniMVS's default: 32).
         num_indices: D, output inverse-depth hypotheses (the paper: 96); a multiple of 32.
-        size: ``(H, W)`` of the equirect output (the paper: 160×640); multiples of 32.
+        size: ``(H, W)`` of the equirect output (the paper: ``(160, 640)``, 640×160); multiples of 32.
         normals: build the normal head (resampling + :class:`NormalHead`). None: True for the
             paper's variant, False for ``"omnimvs"`` (OmniMVS has no normal head).
         ops: ``"fused"`` — the public ops (``fs.sweep``, ``fs.softargmax_confidence``,
@@ -305,8 +305,8 @@ class OmniMVSNet(nn.Module):
             raise ValueError(f"num_indices: expected a positive multiple of 32 (D/2 spheres, halved four more "
                              f"times by the hourglass), got {num_indices}")
         if H < 32 or W < 32 or H % 32 or W % 32:
-            raise ValueError(f"size: expected (H, W) multiples of 32 (the hourglass's deepest level is at 1/32), "
-                             f"got {tuple(size)}")
+            raise ValueError(f"size: expected a width and height that are multiples of 32 (the hourglass's deepest "
+                             f"level is at 1/32), got {W}x{H} (W x H, as --size takes it; size=(H, W) = {(H, W)})")
         if C < 1:
             raise ValueError(f"base_channels: expected a positive integer, got {base_channels}")
         if min_depth is None:
