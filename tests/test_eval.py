@@ -155,6 +155,35 @@ def test_eval_cli_on_synthetic_frames(checkpoints, tmp_path, capsys):
     assert names == [f["name"] for f in report["results"][net_name[0]]["frames"]] and len(names) == 2
 
 
+def test_eval_cli_shows_each_phase_with_a_time_estimate(checkpoints, capsys, monkeypatch):
+    """Issue 25 item 5: ``eval --synthetic N`` shows a bar with rate and time left for each
+    phase — rendering the scenes (once, for both methods), the network, the classical sweep —
+    and nothing with ``--quiet``."""
+    import re
+
+    rendered = []
+    real = fsdata.synthetic_batch
+
+    def counting(rig, seeds, *a, **k):
+        rendered.extend(seeds)
+        return real(rig, seeds, *a, **k)
+
+    monkeypatch.setattr(fsdata, "synthetic_batch", counting)
+    argv = ["eval", checkpoints[True], "--synthetic", "3", "--batch-size", "2", "--device", "cpu", "--no-plane-fit"]
+    assert main(argv) == 0
+    err = capsys.readouterr().err
+    assert rendered == fsdata.validation_seeds(3)  # each scene rendered once
+    at = []
+    for phase in ("rendering 3 held-out scenes", "network C=2 +normals", "classical sweep"):
+        # tqdm's last state of the bar: n/N [elapsed<left, rate]
+        m = re.search(re.escape(phase) + r": 100%\|[^|]*\| 3/3 \[\d+:\d\d<\d+:\d\d, ", err)
+        assert m, (phase, err)
+        at.append(m.start())
+    assert at == sorted(at)  # in the order they run
+    assert main(argv + ["--quiet"]) == 0
+    assert capsys.readouterr().err == ""
+
+
 def test_eval_cli_on_an_omnimvs_fixture(checkpoints, tmp_path, capsys):
     from test_data import write_omnimvs_folder
 
@@ -445,15 +474,16 @@ def test_paper_tables_are_the_papers():
 
 @pytest.fixture(scope="module")
 def paper_sets(tmp_path_factory):
-    """Folders named as two of the paper's datasets (3 frames each; omnihouse's GT ±90°, taller
-    than the output, and frame 3 without GT) and a C=4 checkpoint trained "with L_conf"."""
+    """Folders named as two of the paper's datasets in the public format (3 frames each; sunny's
+    GT ±45° as Sunny's 160x640, omnihouse's ±90° as OmniHouse's 320x640, frame 3 without GT) and
+    a C=4 checkpoint trained "with L_conf"."""
     from test_data import write_omnimvs_folder
 
     folder = tmp_path_factory.mktemp("paper")
     rig = synthetic.default_rig(0.1, min_depth=1.0)
-    write_omnimvs_folder(folder / "sunny", rig, seeds=[21, 22, 23], gt_size=(32, 64), num_indices=32)
-    write_omnimvs_folder(folder / "omnihouse", rig, seeds=[24, 25, 26], gt_size=(64, 64), num_indices=32,
-                         gt_phi_deg=90.0, gt_frames=[1, 2])
+    write_omnimvs_folder(folder / "sunny", rig, seeds=[21, 22, 23], gt_size=(16, 64), num_indices=32)
+    write_omnimvs_folder(folder / "omnihouse", rig, seeds=[24, 25, 26], gt_size=(32, 64), num_indices=32,
+                         gt_frames=[1, 2])
     torch.manual_seed(1)
     net = OmniMVSNet(synthetic.default_rig(0.05), base_channels=4, normals=False, num_indices=32, size=(32, 64))
     ckpt = str(save_checkpoint(folder / "c4.pt", net, step=5, extra={"train_config": {"loss": "conf"}}))
@@ -493,12 +523,14 @@ def test_eval_cli_several_datasets_paper_frames_and_compare(paper_sets, tmp_path
     assert o["measures"]["rms"] == pytest.approx(math.sqrt((per["sunny"]["mse"] + per["omnihouse"]["mse"]) / 2))
     assert report["paper"]["config"] == {"C": 4, "loss": "conf", "fine_tuned": False}
     assert report["paper"]["table_ii"]["row"] == "C4 L_conf"
-    # omnihouse's ±90° GT (64 rows) is centre-cropped to the output's 32 rows (16..47): the
-    # command counts the pixels the protocol counts on that crop
-    from fastsweep.data import read_inverse_depth
+    # omnihouse's ±90° GT is fitted once to the output's ±45° rows: the command counts the
+    # pixels the protocol counts on the file as read, which are the training mask's
+    from fastsweep.data import OmniMVSDataset, read_inverse_depth
 
     inv = read_inverse_depth(str(folder / "omnihouse" / "omnidepth_gt_64" / "00001.tiff"))
-    _, valid = ev.PROTOCOLS["omnimvs"].ground_truth(inv[16:48], (32, 64), 32, 1.0)
+    _, valid = ev.PROTOCOLS["omnimvs"].ground_truth(inv, (32, 64), 32, 1.0)
+    train_mask = OmniMVSDataset(folder / "omnihouse", size=(32, 64), num_indices=32, split=[1])[0]["valid"]
+    assert torch.equal(valid, train_mask)
     assert report["datasets"]["omnihouse"]["results"]["network C=4"]["frames"][0]["valid_pixels"] == int(valid.sum())
 
 
@@ -531,3 +563,48 @@ def test_eval_cli_selection_errors_are_one_line(paper_sets, checkpoints, tmp_pat
                  "--no-plane-fit"]) == 0
     text = capsys.readouterr().out
     assert "Table II has no row for this configuration" in text and "Table I has no rows" in text
+
+
+def test_package_records_the_overall_of_a_several_dataset_eval(paper_sets, tmp_path, capsys):
+    """Issue 24 item 7: ``models.package --eval`` of a several-dataset ``eval --out`` report
+    records each method's Overall and per-dataset measures (not the whole report), and
+    ``model_info()`` prints them; a file it cannot read is refused in one line naming it,
+    before anything is written."""
+    from fastsweep import models
+
+    folder, ckpt = paper_sets
+    out = tmp_path / "e.json"
+    assert main(["eval", ckpt, "--data", str(folder / "sunny"), "--data", str(folder / "omnihouse"), "--split",
+                 "all", "--frames", "2", "--no-plane-fit", "--device", "cpu", "--quiet", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    shelf = tmp_path / "models"
+    info = models.package(ckpt, "c4", description="two datasets", command="fastsweep train ...",
+                          eval_results=str(out), folder=str(shelf))
+    assert set(info.measures) == {"network C=4", "classical sweep"}
+    for method, rec in info.measures.items():
+        assert rec["measures"] == report["overall"][method]["measures"] and rec["num_frames"] == 4
+        assert set(rec["datasets"]) == {"sunny", "omnihouse"}
+        for name, per in rec["datasets"].items():
+            assert per["measures"] == report["datasets"][name]["results"][method]["measures"]
+            assert per["source"] == report["datasets"][name]["source"] and "frames" not in per
+    assert "sunny: " in info.meta["measured_on"] and "omnihouse: " in info.meta["measured_on"]
+    mae = report["overall"]["network C=4"]["measures"]["mae"]
+    assert f"  network C=4 (Overall of sunny, omnihouse): MAE {mae:.2f}," in repr(info).splitlines()[2]
+    assert repr(models.model_info("c4", folder=str(shelf))) == repr(info)
+
+    # refused in one line naming the file (and the flag on the command line), nothing written
+    capsys.readouterr()
+    (tmp_path / "text.json").write_text("MAE 2.5\n")
+    (tmp_path / "list.json").write_text("[1, 2]")
+    (tmp_path / "other.json").write_text(json.dumps({"overall": {"x": 1}, "datasets": {}}))
+    for name, words in (("text.json", "not JSON"), ("list.json", "got a JSON list"),
+                        ("other.json", "'overall' / 'datasets'"), ("missing.json", "not found")):
+        path = str(tmp_path / name)
+        with pytest.raises((ValueError, FileNotFoundError), match=words):
+            models.package(ckpt, "bad", description="d", command="c", eval_results=path, folder=str(shelf))
+        assert models.main(["package", ckpt, "--name", "bad", "--description", "d", "--command", "c", "--eval", path,
+                            "--folder", str(shelf)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"python -m fastsweep.models: --eval: {path}: ") \
+            and words in err[0], err
+        assert sorted(p.name for p in shelf.iterdir()) == ["c4.json", "c4.pt"]
