@@ -60,9 +60,11 @@ SM90_SHARED_BYTES = 232448
 #: ``{kernel: [(bound, where)]}``, bound ``{"spill_stores" | "stack": bytes per thread}``, where
 #: ``{flag: value}`` the launcher flags it is promised for (``{}``: every variant)
 PROMISES = {
-    # kernels/sweep.py, the tile lists: "no failures, at most 8 bytes of stack"
-    **{k: [({"stack": 8}, {})] for k in ("_sweep_fwd_kernel", "_sweep_bwd_atomic_kernel", "_sweep_bwd_gather_kernel",
-                                         "_sweep_keys_kernel", "_project_kernel")},
+    # kernels/sweep.py, the tile lists: "up to 48 B of stack" (it said 8 B, true at the benchmark's
+    # variants, until every variant was built: Kannala–Brandt rigs, float64 grids, channels-last
+    # features in mode b)
+    **{k: [({"stack": 48}, {})] for k in ("_sweep_fwd_kernel", "_sweep_bwd_atomic_kernel", "_sweep_bwd_gather_kernel",
+                                          "_sweep_keys_kernel", "_project_kernel")},
     # kernels/resample.py, _FWD_TILES: "no spills with 32-bit offsets"; _BWD_TILES: "at most 40 B
     # of spill stores" (both said "no spills" until these builds measured them)
     "_resample_fwd_kernel": [({"spill_stores": 0}, {"OFF_T": "int32"})],

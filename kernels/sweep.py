@@ -558,8 +558,9 @@ def _tiles(names, rows):
     return [dict(zip(names, r)) for r in rows]
 
 
-# Candidates (bench/tune_sweep.py --compile builds them all for sm_90: no failures, at most 8
-# bytes of stack). Tiles are
+# Candidates (bench/tune_sweep.py --compile builds them all for sm_90, every variant: no failures;
+# at most 8 bytes of stack at the benchmark's variants, up to 48 B — 40 B of spill stores — with
+# Kannala–Brandt rigs, float64 grids or channels-last features in mode b). Tiles are
 # (pixels × rows) with BLOCK_P = 32·num_warps or more: each thread then owns whole pixels, and
 # Triton keeps the per-pixel coordinates (the float64 projection in mode b) in their own layout,
 # computed once per pixel (PTX: one sqrt.rn.f64 per thread), instead of recomputing them on every
