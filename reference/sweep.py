@@ -63,8 +63,9 @@ def sweep_forward(features: torch.Tensor, grid: torch.Tensor, out_dtype=None) ->
     acc = checks.acc_dtype(features)
     out = features.new_zeros((B, K, C, D * H * W), dtype=acc)
     # A tap outside the map has weight 0, which zeroes a finite feature exactly: only maps holding
-    # inf or NaN need each term masked (one pass over the small maps instead of one per tap).
-    finite = bool(torch.isfinite(features).all())
+    # inf or NaN need each term masked. A finite sum proves every element finite (an inf or NaN
+    # makes it non-finite; an overflowing sum only costs the masks): one reduction, no temporaries.
+    finite = bool(torch.isfinite(features.sum(dtype=acc)))
     for k in range(K if h * w else 0):  # a map of no pixels has no taps: every sample is 0
         fk = features[:, k].reshape(B, C, h * w).to(acc)
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
@@ -84,7 +85,7 @@ def sweep_backward(grad: torch.Tensor, grid: torch.Tensor, h: int, w: int, dtype
     acc = checks.acc_dtype(grad)
     g = grad.reshape(B, K, C, D * H * W).to(acc)
     out = grad.new_zeros((B, K, C, h * w), dtype=acc)
-    finite = bool(torch.isfinite(g).all())  # as in the forward: weight 0 zeroes a finite gradient
+    finite = bool(torch.isfinite(g.sum()))  # as in the forward: weight 0 zeroes a finite gradient
     for k in range(K if h * w else 0):  # nothing to scatter into
         for idx, wgt, inside in bilinear_taps(grid[:, k].reshape(G, D * H * W, 2), h, w):
             idx = idx[:, None, :].expand(B, C, -1)

@@ -7,7 +7,9 @@ native cuDNN path), then the few border columns whose taps cross the seam are re
 narrow slab of wrapped columns and written over the zero-padded ones. ``F.pad(mode="circular")``
 would give the same numbers but copy every volume once more and keep that copy alive for the
 backward (~0.6 GB per 3D convolution at the paper's sizes, batch 4, float32); here the price is
-one transient copy of the output's gradient in the backward (autograd's ``CopySlices``).
+one transient copy of the output's gradient in the backward (autograd's ``CopySlices``). That is
+the CUDA path. On the CPU, where the slabs' slices cost more time than the copy costs memory, the
+padded copy is taken (``CPU_PADDED_COPY``; the tests run both).
 """
 
 from __future__ import annotations
@@ -45,6 +47,28 @@ def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Te
     return out
 
 
+class _CircularPadX(torch.autograd.Function):
+    """``x (..., W)`` -> ``(..., W + 2p)``, p wrapped columns on each side (p <= W). Autograd of
+    ``torch.cat`` of slices gives x's gradient as three full-size tensors summed (a zero-filled one
+    per slice); here it is one copy of the middle plus the p wrapped columns added in place: half
+    the time forward and backward at the CPU step's full-resolution sweep (16 x 4 x 16 x 64 x 256).
+    The backward is plain differentiable ops, so double backward works."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, p: int) -> Tensor:
+        ctx.p = p
+        W = x.shape[-1]
+        return torch.cat([x[..., W - p:], x, x[..., :p]], -1)
+
+    @staticmethod
+    def backward(ctx, g: Tensor):
+        p = ctx.p
+        gx = g[..., p:-p].clone()
+        gx[..., :p] += g[..., -p:]
+        gx[..., -p:] += g[..., :p]
+        return gx, None
+
+
 def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor:
     """A convolution of ``x`` whose last axis wraps around: ``padded(t)`` is it with zero padding p
     along x, ``unpadded_x(t)`` without padding along x (kernel width kw, stride s)."""
@@ -55,7 +79,7 @@ def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor
         # On the CPU the padded copy is the cheaper one: each slab's slices of x cost a zero-filled
         # gradient of x's full size in the backward (SliceBackward), and the stride-1 (1, 3, 3)
         # convolutions of the CPU training step ran 2x faster forward and backward this way (issue 29)
-        return unpadded_x(torch.cat([x[..., W - p:], x, x[..., :p]], -1))
+        return unpadded_x(_CircularPadX.apply(x, p))
     if W < 2 * kw + 2 * s:
         # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
         return unpadded_x(x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W))
@@ -150,8 +174,9 @@ class TransferConv(nn.Module):
     ``weight (C, C, 3, 3)`` and ``bias (C,)`` have the shapes of OmniMVS's
     ``spherical_sweep.transfer_conv.conv`` (an ``nn.Conv2d``); they run as a (1, 3, 3) 3D
     convolution over the camera-major volume viewed as ``(B·K, C, N, H, W)`` (no copy), so output
-    pixel j is centred on sweep pixel 2j (SPEC §1). Columns wrap around with ``wrap_x`` (the
-    zero-padded convolution with its seam columns recomputed, no padded copy of the volume).
+    pixel j is centred on sweep pixel 2j (SPEC §1). Columns wrap around with ``wrap_x`` (on CUDA the
+    zero-padded convolution with its seam columns recomputed, no padded copy of the volume; on the
+    CPU the padded copy, which is faster there).
 
     The sweep and this convolution are two steps today; :meth:`fastsweep.nn.OmniMVSNet.transfer_sweep`
     is the one place a fused ``fs.sweep_conv(features, weight, bias, ...)`` replaces them.
