@@ -1,7 +1,7 @@
 """Benchmark of ``fastsweep.softargmax_confidence`` (SPEC §2.2) on CUDA.
 
 Times the Triton op, the eager reference and ``torch.compile`` of the reference, forward and
-forward+backward, over B 1–8 and D 48–192 at the paper's 160×640 output; reports effective GB/s
+forward+backward, over B 1–8 and D 48–192 at the paper's 640×160 output; reports effective GB/s
 against the copy bandwidth measured in the same run and the peak memory of forward+backward.
 
 Bytes the op must move (the floor, from the launchers): forward reads V once and writes seven
@@ -345,7 +345,7 @@ def summary(result: dict) -> str:
     lines += result["profile_fb_b1"].splitlines()[:16]
     for name, cfgs in result["chosen_configs"].items():
         lines += [f"  {name} {k}: {v}" for k, v in cfgs.items()]
-    lines.append("softargmax_confidence (float32, H×W = 160×640; ms are do_bench medians, eager launches;"
+    lines.append("softargmax_confidence (float32, W×H = 640×160; ms are do_bench medians, eager launches;"
                  " x = speed-up over torch.compile)")
     lines.append(harness.table(result["rows"], COLUMNS))
     lines.append("the same, replayed from CUDA graphs (GPU time, launch overhead removed); % of copy bandwidth;"

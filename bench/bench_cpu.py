@@ -2,9 +2,9 @@
 
     python bench/bench_cpu.py
 
-Sizes (SPEC §4): sweep of K = 4 cameras' C = 16 features at stride 2 (384×400) onto D = 48
+Sizes (SPEC §4): sweep of K = 4 cameras' C = 16 features at stride 2 (400×384) onto D = 48
 spheres of 80×320 (half the output resolution); softargmax_confidence of (B, 96, 160, 640);
-resample of three encoder levels (C = 32, 64, 128 at r = 2, 4, 8) at 160×640.
+resample of three encoder levels (C = 32, 64, 128 at r = 2, 4, 8) at 640×160.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ full-resolution volume): what the transfer costs, and what a fused ``sweep_conv`
    the same weights through ``fastsweep.reference``, float32 and bfloat16 autocast, against the
    float64 reference network: every output and the parameter gradients.
 2. One training step at the paper's recipe — forward, ``L_conf + λ_n·L_normal``, backward, SGD
-   (lr 0.003) — at C = 16, batch 4, 640×160, D = 96 on the default rig (4 × 768×800 fisheyes;
+   (lr 0.003) — at C = 16, batch 4, 640×160, D = 96 on the default rig (4 × 800×768 fisheyes;
    random images and targets, it is a timing): ``ops="fused"`` vs ``ops="reference"``, float32
    and bfloat16 autocast, eager and ``torch.compile`` (and ``checkpoint=True`` once), the fused
    bfloat16 step also with ``transfer=False``. GPU time (the whole step, SGD update included,
@@ -61,7 +61,7 @@ OPS_CATEGORIES = ("sweep", "softargmax_confidence", "resample")
 SCOPE_CATEGORIES = OPS_CATEGORIES + ("transfer_conv",)  # OmniMVSNet's record_function scopes
 CHECK = {"base_channels": 4, "num_indices": 32, "size": (64, 256)}  # the correctness network
 CHECK_RIG_SCALE = 0.25
-RIG_SCALE = 1.0  # the default rig: 4 × 768×800
+RIG_SCALE = 1.0  # the default rig: 4 × 800×768
 DEVICE = "cuda"  # the module constants above let a CPU smoke run shrink everything
 
 
@@ -273,7 +273,7 @@ def check_correctness(seed=None) -> list[dict]:
     """Fused (Triton) vs reference network vs the float64 reference network, same weights."""
     g = torch.Generator(device=DEVICE)
     g.seed() if seed is None else g.manual_seed(seed)
-    rig = default_rig(scale=CHECK_RIG_SCALE)  # 4 × 192×200
+    rig = default_rig(scale=CHECK_RIG_SCALE)  # 4 × 200×192
     kw = CHECK
     torch.manual_seed(int(torch.randint(0, 2**31, (1,), generator=g, device=DEVICE)))
     fused = OmniMVSNet(rig, ops="fused", **kw).to(DEVICE)

@@ -1,7 +1,7 @@
 """Benchmark of ``fastsweep.resample`` (SPEC §2.3) on CUDA.
 
 Problem: B = 4 and B = 1, the network's five encoder levels at C = 16 (issue 18: 2C, 4C, 4C, 4C,
-8C at r = 2, 4, 8, 16, 32: 32, 64, 64, 64, 128 channels) of a D = 96 sweep at 160×640 (depths 48,
+8C at r = 2, 4, 8, 16, 32: 32, 64, 64, 64, 128 channels) of a D = 96 sweep at 640×160 (depths 48,
 24, 12, 6, 3), float32, one launch per kernel, a smooth index map (low-frequency noise over
 [0, 95], as a network predicts; random indices defeat the caches).
 

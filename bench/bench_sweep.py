@@ -1,7 +1,7 @@
 """Benchmark of ``fastsweep.sweep`` (SPEC §2.1, issue 8) on CUDA.
 
-Real geometry: :func:`fastsweep.synthetic.default_rig` (four 220° 768×800 OCam cameras, the
-``sunny_single`` rig), features at stride 2 (384×400), every other one of 96 spheres from the
+Real geometry: :func:`fastsweep.synthetic.default_rig` (four 220° 800×768 OCam cameras, the
+``sunny_single`` rig), features at stride 2 (400×384), every other one of 96 spheres from the
 rig's minimum depth (48), output 80×320. Sizes B = 1, C = 32 and B = 4, C = 16 (K = 4).
 
 Contenders, each timed from CUDA-graph replays (GPU time, the targets) and by ``do_bench``
@@ -598,7 +598,7 @@ def summary(result: dict) -> str:
     for name, cfgs in result.get("chosen_configs", {}).items():
         lines += [f"  {name} {kk}: {v}" for kk, v in cfgs.items()]
     rows = result.get("rows", [])
-    lines.append("sweep (K=4, 48 spheres, 80x320, stride-2 384x400 features): GPU time from CUDA-graph replays; "
+    lines.append("sweep (K=4, 48 spheres, 320x80, stride-2 400x384 features): GPU time from CUDA-graph replays; "
                  "% of copy bandwidth on the byte floor; x = speed-up over grid_sample+cat")
     lines.append(harness.table(rows, COLUMNS))
     lines.append("the same, do_bench wall time with the host")

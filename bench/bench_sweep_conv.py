@@ -4,8 +4,8 @@
     python bench/bench_sweep_conv.py [--quick]       # on the GPU (also a section of bench/gpu_check.py)
     python bench/bench_sweep_conv.py --cpu-dry-run   # every code path on the CPU, interpreted, tiny sizes
 
-Problem (the paper's, SPEC §4): the default rig (four 220° 768×800 OCam cameras), features at
-stride 2 (384×400), every other one of D = 96 spheres (48), the full output resolution 160×640
+Problem (the paper's, SPEC §4): the default rig (four 220° 800×768 OCam cameras), features at
+stride 2 (400×384), every other one of D = 96 spheres (48), the full output resolution 640×160
 swept and convolved to 80×320; B = 1 and 4, C = C_out = 4, 8, 16; float32 and bfloat16 features.
 
 Contenders, each timed from CUDA-graph replays (GPU time) and by ``do_bench`` (wall time), forward
@@ -483,7 +483,7 @@ def summary(result: dict) -> str:
         lines += [f"  {name} {kk}: {v}" for kk, v in cfgs.items()]
     rows = result.get("rows", [])
     lines.append(f"sweep_conv (K=4, {N_SPHERES} spheres, {SIZE[0]}x{SIZE[1]} swept -> {SIZE[0] // 2}x{SIZE[1] // 2}, "
-                 "384x400 features): GPU time from CUDA-graph replays; % of copy bandwidth on the byte floor; "
+                 "400x384 features): GPU time from CUDA-graph replays; % of copy bandwidth on the byte floor; "
                  "x = speed-up over the two-step path (sweep + cuDNN conv, zero columns)")
     lines.append(harness.table(rows, COLUMNS))
     lines.append("the same, do_bench wall time with the host")

@@ -167,8 +167,8 @@ def record(scenarios=None) -> list[Launch]:
 
 
 # ---- the scenarios: the launchers' inputs ----------------------------------------------------
-# Sizes: the benchmark shapes' divisibility (multiples of 16 where those are: 384x400 features,
-# 48 spheres, 80x320 / 160x640 outputs, D = 96), small enough to allocate; plus awkward sizes
+# Sizes: the benchmark shapes' divisibility (multiples of 16 where those are: 400x384 features,
+# 48 spheres, 320x80 / 640x160 outputs, D = 96), small enough to allocate; plus awkward sizes
 # (odd, 1, strided). The launchers' outputs are never written, so contents do not matter.
 
 F32, F16, BF16, F64 = torch.float32, torch.float16, torch.bfloat16, torch.float64
@@ -289,7 +289,7 @@ SCENARIOS = [
     ("confidence f32 cropped, g_index", lambda: _confidence((1, 37, 13, 29), F32, "cropped", "index")),
     ("confidence f32 g_confidence", lambda: _confidence((1, 48, 16, 32), F32, "contiguous", "confidence")),
     ("confidence bf16 g_value+g_entropy", lambda: _confidence((2, 192, 16, 32), BF16, "contiguous", "value_entropy")),
-    # sweep (B, C, h, w, N, H, W): as tune_sweep's benchmark (1, 32, 384x400, 48, 80x320), both modes
+    # sweep (B, C, h, w, N, H, W): as tune_sweep's benchmark (1, 32, 400x384, 48, 320x80), both modes
     ("sweep grid f32", lambda: _sweep(1, 32, 16, 32, 16, 16, 32)),
     ("sweep grid f32 -> bf16, grad bf16", lambda: _sweep(1, 32, 16, 32, 16, 16, 32, out_dtype=BF16)),
     ("sweep grid f32 channels-last", lambda: _sweep(1, 32, 16, 32, 16, 16, 32, channels_last=True)),
@@ -306,7 +306,7 @@ SCENARIOS = [
     ("sweep grid f16, K = C = 1, odd", lambda: _sweep(1, 1, 5, 6, 7, 3, 5, dtype=F16, grid_dtype=F16, K=1)),
     ("sweep per-batch grid f64, C = 7, grad bf16", lambda: _sweep(3, 7, 16, 32, 16, 16, 32, grid_dtype=F64,
                                                                   per_batch=True, grad_dtype=BF16)),
-    # sweep_conv (B, C, h, w, N, H, W): the benchmark's (4, 16, 384x400, 48, 160x640); dot (C = 16)
+    # sweep_conv (B, C, h, w, N, H, W): the benchmark's (4, 16, 400x384, 48, 640x160); dot (C = 16)
     # and FMA (C < 16) paths, both modes, wrap on and off, deterministic, dtypes
     ("sweep_conv grid C16 f32", lambda: _sweep_conv(4, 16, 16, 32, 16, 32, 64, paths=("atomic", "gather"))),
     ("sweep_conv grid C16 bf16 channels-last", lambda: _sweep_conv(4, 16, 16, 32, 16, 32, 64, dtype=BF16,

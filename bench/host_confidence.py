@@ -75,6 +75,6 @@ def measure(B: int = 1, D: int = 96, H: int = 160, W: int = 640) -> dict:
 if __name__ == "__main__":
     print(harness.environment())
     for B in (1, 4):
-        print(f"B={B}, D=96, 160x640")
+        print(f"B={B}, D=96, 640x160")
         for name, r in measure(B).items():
             print(f"  {name:38s} " + "  ".join(f"{k} {v:.4g}" for k, v in r.items()))

@@ -22,7 +22,7 @@ mid-run loses at most that much training; ``--resume-from`` continues each run e
 evaluation runs once every run has its N steps.
 
 Scale (default): the paper's — C = 8, D = 96, output 640×160 (±45°), the default rig at image
-scale 0.5 (four 220° cameras of 384×400), batch 4, SGD lr 0.003 momentum 0.9, λ_v = 0.5, λ_c = 1,
+scale 0.5 (four 220° cameras of 400×384), batch 4, SGD lr 0.003 momentum 0.9, λ_v = 0.5, λ_c = 1,
 λ_n = 1, λ_h = 1, k = 10; the network is the paper's (OmniMVS's layout, the transfer path).
 
 Writes under $OUT (at most 8 files): ``train_experiment.json`` (the configs, steps, throughput in

@@ -149,7 +149,33 @@ def as_checkpoint(obj, path="checkpoint") -> dict:
         if key not in obj:
             raise ValueError(f"{path}: checkpoint has no {key!r} entry")
     check_architecture(obj, path)
+    _as_written(obj["model"], path)
     return obj
+
+
+# What networks did before their config recorded it (fastsweep 0.1.0 up to issue 26): pixel-centre
+# sampling, the B·K images' pooled BatchNorm, the float grey mean, for both variants.
+_BEFORE_CONVENTIONS = {"feature_pixels": "centre", "per_camera_bn": False, "grey": "mean"}
+
+
+def _as_written(model: dict, path) -> None:
+    """Fill, in a checkpoint's network config written before the sampling convention, per-camera
+    BatchNorm and grey conversion were recorded, the behaviour its network had: without this an
+    older ``variant="omnimvs"`` checkpoint would load with OmniMVS's conventions (the variant's
+    defaults now) and sample other pixels than it was trained on. Such a ``transfer=False``
+    network was trained on half-resolution rows that drifted by up to one output row from its
+    decoder's (fixed since): it loads as it is now, with a warning."""
+    if not isinstance(model, dict) or "feature_pixels" in model:
+        return
+    for key, value in _BEFORE_CONVENTIONS.items():
+        model.setdefault(key, value)
+    if model.get("transfer") is False:
+        import warnings
+
+        warnings.warn(f"{os.fspath(path)}: a transfer=False network written before its half-resolution sweep "
+                      "sampled the output's rows 2y (its rows drifted by up to one output row): it now runs "
+                      "aligned, which is not quite what it was trained on; retrain it to use it as it is",
+                      stacklevel=3)
 
 
 def load_checkpoint(path, map_location="cpu") -> dict:

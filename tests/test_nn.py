@@ -7,6 +7,7 @@ list of names and shapes and a functional forward) — at a tiny size that keeps
 import copy
 import io
 import math
+import warnings
 
 import cv2
 import numpy as np
@@ -1010,6 +1011,30 @@ def test_checkpoint_of_another_layout_is_refused_by_name(frame, tmp_path):
     for fn in (load_model, load_checkpoint):
         with pytest.raises(ValueError, match=r"old\.pt: a checkpoint of network layout 1 .*retrain it"):
             fn(tmp_path / "old.pt")
+
+
+def test_checkpoints_written_before_the_conventions_load_as_they_were_trained(frame, tmp_path):
+    """A checkpoint whose config predates feature_pixels / per_camera_bn / grey (issue 26) ran
+    pixel centres, pooled BatchNorm and the float grey mean in both variants: it loads so, not with
+    the omnimvs variant's new defaults; an old transfer=False one loads with a warning (its
+    half-resolution rows were misaligned when it was trained, issue 24.3)."""
+    rig = frame[0]
+    for kw, warns in (({"variant": "omnimvs"}, False), ({"transfer": False}, True)):
+        path = save_checkpoint(tmp_path / "new.pt", make_net(rig, normals=False, **kw), step=3)
+        old = torch.load(path, weights_only=True)
+        for key in ("feature_pixels", "per_camera_bn", "grey"):
+            del old["model"][key]
+        torch.save(old, tmp_path / "old.pt")
+        if warns:
+            with pytest.warns(UserWarning, match=r"old\.pt: a transfer=False network written before"):
+                net, _ = load_model(tmp_path / "old.pt")
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("error")
+                net, _ = load_model(tmp_path / "old.pt")
+        assert (net.feature_pixels, net.per_camera_bn, net.grey) == ("centre", False, "mean"), kw
+        new, _ = load_model(path)  # a checkpoint that records them keeps its own
+        assert new.config["feature_pixels"] == ("omnimvs" if kw.get("variant") == "omnimvs" else "centre")
 
 
 def test_sgd_steps_lower_the_loss(frame):

@@ -618,3 +618,22 @@ def test_init_refuses_another_network_naming_both(tmp_path, capsys):
     path = save_checkpoint(tmp_path / "three.pt", OmniMVSNet(three, base_channels=2, num_indices=32, size=(32, 64)))
     with pytest.raises(ValueError, match=r"--init: .*three.pt was trained for 3 cameras, the run's rig has 4"):
         train(TrainConfig(out=str(tmp_path / "new"), init=str(path), loss="conf", image_scale=0.05, progress=False))
+
+
+def test_dataset_batches_skip_the_ground_truth_as_read(tmp_path):
+    """Training stacks the maps fitted to the output grid; the GT files as read may differ in
+    shape between frames (collate refuses to stack those), and training never reads them."""
+    from fastsweep.train.sources import DatasetSource
+
+    h, w, H, W = 6, 8, 4, 16
+
+    def item(i, gt_rows):
+        return {"images": torch.rand(4, 3, h, w), "masks": torch.zeros(4, h, w, dtype=torch.bool),
+                "gt_index": torch.rand(H, W), "valid": torch.ones(H, W, dtype=torch.bool),
+                "gt_normals": torch.rand(3, H, W), "gt_inverse_depth": torch.rand(gt_rows, W), "name": str(i)}
+
+    src = DatasetSource.__new__(DatasetSource)
+    src.cfg, src.dist, src.device, src._perms = TrainConfig(out=str(tmp_path)), Dist(), torch.device("cpu"), {}
+    src.ds = [item(0, 4), item(1, 8)]
+    b = src.batch(0, 2)
+    assert tuple(b["gt_index"].shape) == (2, H, W) and b["gt_inverse_depth"] is None

@@ -163,11 +163,14 @@ def _synthetic_source(args, net, dev):
     seeds = data.validation_seeds(n)
     rendered, done = [], _progress(f"rendering {n} held-out scenes", n, args.quiet, unit="scene")
     for s in range(0, n, args.batch_size):
-        rendered.append(data.synthetic_batch(net.rig, seeds[s:s + args.batch_size], net.size, net.num_indices,
-                                             device=dev, min_depth=net.min_depth, phi_max_deg=net.phi_max_deg))
+        # rendered on the device, kept in host memory (~30 MB a scene at the default rig's full
+        # images: a GPU would hold every scene at once), moved back a batch at a time
+        rendered.append(data.to_device(data.synthetic_batch(
+            net.rig, seeds[s:s + args.batch_size], net.size, net.num_indices, device=dev, min_depth=net.min_depth,
+            phi_max_deg=net.phi_max_deg), "cpu"))
         done(min(s + args.batch_size, n))
-    return {"net": net, "rig": net.rig, "batches": lambda: iter(rendered), "n": n, "min_depth": net.min_depth,
-            "source": f"{n} held-out synthetic scenes (fastsweep.data.validation_seeds)"}
+    return {"net": net, "rig": net.rig, "batches": lambda: (data.to_device(b, dev) for b in rendered), "n": n,
+            "min_depth": net.min_depth, "source": f"{n} held-out synthetic scenes (fastsweep.data.validation_seeds)"}
 
 
 def _progress(what: str, n: int, quiet: bool, unit: str = "frame"):

@@ -18,8 +18,8 @@ Two sources, one module each:
   datasets ship them (images, ``config.yaml``, the official two-page GT TIFFs, split lists).
 """
 
-from .omnimvs import OFFICIAL_SPLITS, OmniMVSDataset, collate, read_inverse_depth
+from .omnimvs import OFFICIAL_SPLITS, OmniMVSDataset, collate, read_inverse_depth, to_device
 from .scenes import VALIDATION_SEED_BASE, SyntheticScenes, synthetic_batch, training_seeds, validation_seeds
 
-__all__ = ["SyntheticScenes", "synthetic_batch", "OmniMVSDataset", "collate", "read_inverse_depth",
+__all__ = ["SyntheticScenes", "synthetic_batch", "OmniMVSDataset", "collate", "read_inverse_depth", "to_device",
            "OFFICIAL_SPLITS", "VALIDATION_SEED_BASE", "validation_seeds", "training_seeds"]

@@ -99,6 +99,14 @@ def _frame_number(entry: str, where: str) -> int:
     return int(m.group(1))
 
 
+def to_device(batch: dict, device) -> dict:
+    """A batch dict with its tensors on ``device`` (other entries as they are); copies to a GPU do
+    not wait for the host, copies to the host do (a non-blocking one may be read before it lands)."""
+    non_blocking = torch.device(device).type != "cpu"
+    return {k: (v.to(device, non_blocking=non_blocking) if isinstance(v, torch.Tensor) else v)
+            for k, v in batch.items()}
+
+
 def collate(samples: Sequence[dict]) -> dict:
     """Stack :meth:`OmniMVSDataset.__getitem__` samples into a batch dict (``None`` stays None)."""
     if not samples:

@@ -11,9 +11,9 @@ import torch
 
 from .. import data, synthetic
 from ..cameras import Rig
+from ..data import to_device
 from .config import TrainConfig
 from .distributed import Dist
-from .step import to_device
 
 __all__ = ["training_rig", "build_network", "SyntheticSource", "DatasetSource", "training_source",
            "validation_batches"]
@@ -92,7 +92,10 @@ class DatasetSource:
 
     def batch(self, step: int, per_rank: int) -> dict:
         first = (step * self.dist.world + self.dist.rank) * per_rank
-        b = data.collate([self.ds[self._item(first + i)] for i in range(per_rank)])
+        # training reads the fitted maps (gt_index, valid, gt_normals), not the file as read, whose
+        # shape may differ between frames (collate would refuse to stack them)
+        items = [self.ds[self._item(first + i)] for i in range(per_rank)]
+        b = data.collate([{k: v for k, v in it.items() if k != "gt_inverse_depth"} for it in items])
         return to_device(b, self.device)
 
 

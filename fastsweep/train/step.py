@@ -7,16 +7,12 @@ from typing import Optional
 import torch
 
 from .. import losses
+from ..data import to_device
 from ..inference import autocast
 from .config import TrainConfig
 from .distributed import Dist
 
 __all__ = ["compute_loss", "train_step", "to_device"]
-
-
-def to_device(batch: dict, device) -> dict:
-    """A batch dict with its tensors on ``device`` (other entries as they are)."""
-    return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
 def compute_loss(out, batch: dict, cfg: TrainConfig, dist: Optional[Dist] = None):
