@@ -1070,10 +1070,13 @@ def test_checkpoint_gives_the_same_gradients(frame):
         assert torch.allclose(a, b, rtol=1e-5, atol=1e-7), name
 
 
-def test_compile_fullgraph(frame):
+def test_compile_fullgraph(frame, monkeypatch):
     """The whole network, forward and backward, in one graph (the ops' fake kernels and
     registered backwards, the standardisation); aot_eager keeps the CPU compile short (inductor
-    is timed on the GPU)."""
+    is timed on the GPU). A compiled graph runs the blocks in NCDHW (``_use_d_major``), so the
+    eager runs do too: what is compared is the graph against the same operations run eagerly."""
+    import fastsweep.nn.layers as layers
+    monkeypatch.setattr(layers, "CPU_D_MAJOR", False)
     rig, images, masks, gt = frame
     net = make_net(rig)
     eager = make_net(rig, seed=4)
@@ -1156,6 +1159,53 @@ def test_inference_mode_after_loading(frame, tmp_path):
         assert loaded.sweep.cameras.is_inference()
         assert torch.equal(loaded(images, masks).index, want)
         assert torch.equal(loaded(images, masks).index, want)
+
+
+@pytest.mark.parametrize("wrap_x", [True, False])
+def test_d_major_blocks_equal_the_ncdhw_blocks(wrap_x, wrap_path, monkeypatch):
+    """On the CPU the paper's blocks run on D-major volumes (2D convolutions over (B·D, C, H, W),
+    BatchNorm over (B·D, C, 1, H, W), the 1×1×17 kernels as a matrix product; issue 29): the same
+    sums as the NCDHW blocks they replace, in float64 — output, the input and skip gradients,
+    every parameter's gradient and the running statistics; training and evaluation mode, both
+    strides, with and without the skip, the last (bias, no BatchNorm) up-sampling layer, odd
+    widths, D = 1, both ways of wrapping the columns, and inputs of either layout (the block's output
+    is D-major under its shape)."""
+    import fastsweep.nn.layers as layers
+    from fastsweep.nn.layers import SepConvTranspose3d
+
+    torch.manual_seed(0)
+    cases = [(SepConv3d(3, 4, stride=1, wrap_x=wrap_x), (2, 3, 5, 4, 7), False),
+             (SepConv3d(3, 4, stride=2, wrap_x=wrap_x), (2, 3, 6, 6, 9), True),
+             (SepConv3d(2, 3, stride=1, wrap_x=wrap_x), (1, 2, 1, 3, 5), True),
+             (SepConvTranspose3d(4, 3, wrap_x=wrap_x), (2, 4, 3, 2, 5), True),
+             (SepConvTranspose3d(3, 1, wrap_x=wrap_x, norm_act=False), (2, 3, 4, 3, 6), False)]
+    for m, shape, skip in cases:
+        m = m.double()
+        for p in m.parameters():  # BatchNorm's affine parameters away from 1 and 0
+            p.data.normal_()
+        for training in (True, False):
+            x0 = torch.randn(shape, dtype=torch.float64)
+            out_shape = m.eval()(x0).shape if not training else None
+            results = []
+            for d_major, layout in ((False, "ncdhw"), (True, "ncdhw"), (True, "d-major")):
+                monkeypatch.setattr(layers, "CPU_D_MAJOR", d_major)
+                mi = copy.deepcopy(m).train(training)
+                x = x0.clone() if layout == "ncdhw" else x0.transpose(1, 2).contiguous().transpose(1, 2)
+                x.requires_grad_()
+                y_shape = out_shape or mi.eval()(x0).shape
+                mi.train(training)
+                r = (torch.randn(y_shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+                     .requires_grad_() if skip and mi.bn2 is not None else None)
+                y = mi(x, r)
+                g = torch.linspace(-1, 1, y.numel(), dtype=torch.float64).reshape(y.shape)
+                wrt = [x, *mi.parameters()] + ([r] if r is not None else [])
+                results.append([y, *torch.autograd.grad(y, wrt, g), *[b.clone() for b in mi.buffers()]])
+            ref = results[0]
+            for got in results[1:]:
+                assert len(got) == len(ref)
+                for a, b in zip(got, ref):
+                    torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-12,
+                                               msg=f"{type(m).__name__} {shape} training={training}")
 
 
 @pytest.mark.parametrize("transposed", [False, True])

@@ -27,6 +27,8 @@ __all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "TransferConv", "D
 # On the CPU the wrap-around convolutions take the padded copy (see _wrap_conv); the tests switch
 # this off to run the seam-slab path, which is the CUDA path, on the CPU too.
 CPU_PADDED_COPY = True
+# On the CPU the paper's blocks keep their volumes D-major (see _d_major); False: NCDHW convolutions.
+CPU_D_MAJOR = True
 
 
 def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Tensor:
@@ -55,18 +57,27 @@ class _CircularPadX(torch.autograd.Function):
     The backward is plain differentiable ops, so double backward works."""
 
     @staticmethod
-    def forward(ctx, x: Tensor, p: int) -> Tensor:
-        ctx.p = p
+    def forward(ctx, x: Tensor, p: int, memory_format=None) -> Tensor:
+        ctx.p, ctx.layout = p, memory_format
         W = x.shape[-1]
-        return torch.cat([x[..., W - p:], x, x[..., :p]], -1)
+        if memory_format is None:
+            return torch.cat([x[..., W - p:], x, x[..., :p]], -1)
+        # the padded copy written straight in the convolution's layout: one copy, not a layout
+        # copy and then a padded one (the transfer convolution on the CPU)
+        out = torch.empty((*x.shape[:-1], W + 2 * p), dtype=x.dtype, device=x.device, memory_format=memory_format)
+        out[..., p:W + p].copy_(x)
+        out[..., :p].copy_(x[..., W - p:])
+        out[..., W + p:].copy_(x[..., :p])
+        return out
 
     @staticmethod
     def backward(ctx, g: Tensor):
         p = ctx.p
-        gx = g[..., p:-p].clone()
+        # x's gradient in x's usual layout (contiguous) when the padded copy had another one
+        gx = g[..., p:-p].contiguous() if ctx.layout is not None else g[..., p:-p].clone()
         gx[..., :p] += g[..., -p:]
         gx[..., -p:] += g[..., :p]
-        return gx, None
+        return gx, None, None
 
 
 def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor:
@@ -127,6 +138,13 @@ class WrapConv2d(_WrapConv, nn.Conv2d):
     _functional = staticmethod(F.conv2d)
 
 
+def _folds(x: Tensor, weight: Tensor, padding) -> bool:
+    # a (1, kh, kw) kernel on a volume of depth 1 (the D-major blocks fold D into the batch) is a
+    # 2D convolution; on the CPU oneDNN runs it as one (issue 29)
+    return (x.device.type == "cpu" and x.ndim == 5 and x.shape[2] == 1 and weight.shape[2] == 1
+            and not isinstance(padding, str) and padding[0] == 0)
+
+
 class WrapConv3d(_WrapConv, nn.Conv3d):
     """``nn.Conv3d`` whose x axis (the last one) wraps around; D and H keep zero padding.
 
@@ -134,6 +152,20 @@ class WrapConv3d(_WrapConv, nn.Conv3d):
     """
 
     _functional = staticmethod(F.conv3d)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if self.padding_mode != "zeros" or not _folds(x, self.weight, self.padding):
+            return super().forward(x)
+        # as a 2D convolution of x (B·D, C, H, W), the seam columns fixed before the view is made
+        w, s, p, d = self.weight[:, :, 0], self.stride[1:], self.padding[1:], self.dilation[1:]
+
+        def padded(u):
+            return F.conv2d(u, w, self.bias, s, p, d, self.groups)
+
+        if not self.wrap_x:
+            return padded(x.squeeze(2)).unsqueeze(2)
+        return _wrap_conv(x.squeeze(2), padded, lambda u: F.conv2d(u, w, self.bias, s, (p[0], 0), d, self.groups),
+                          self.kernel_size[-1], s[-1], p[-1]).unsqueeze(2)
 
 
 class WrapConvTranspose3d(nn.ConvTranspose3d):
@@ -153,15 +185,21 @@ class WrapConvTranspose3d(nn.ConvTranspose3d):
                              f"along x (dilation 1, groups 1), got (kernel, stride, padding, output_padding) = {along_x}")
 
     def forward(self, x: Tensor) -> Tensor:
-        out = F.conv_transpose3d(x, self.weight, self.bias, self.stride, self.padding, self.output_padding,
-                                 self.groups, self.dilation)
+        if _folds(x, self.weight, self.padding) and self.output_padding[0] == 0:
+            # as a 2D transposed convolution, its last column fixed before the view is made
+            return self._run(x.squeeze(2), F.conv_transpose2d, self.weight[:, :, 0], self.stride[1:],
+                             self.padding[1:], self.output_padding[1:], self.dilation[1:]).unsqueeze(2)
+        return self._run(x, F.conv_transpose3d, self.weight, self.stride, self.padding, self.output_padding,
+                         self.dilation)
+
+    def _run(self, x, fn, weight, stride, padding, output_padding, dilation):
+        out = fn(x, weight, self.bias, stride, padding, output_padding, self.groups, dilation)
         if self.wrap_x:
             # the only output column that lost a tap to the zero padding is the last one (2W − 1):
             # it gets x[W−1]·w[2] + x[0]·w[0]; a width-2 slab [x[W−1], x[0]] produces it at column 2
             slab = torch.cat([x[..., -1:], x[..., :1]], -1)
-            pad = tuple(self.padding[:-1]) + (0,)
-            opad = tuple(self.output_padding[:-1]) + (0,)
-            edge = F.conv_transpose3d(slab, self.weight, self.bias, self.stride, pad, opad, self.groups, self.dilation)
+            edge = fn(slab, weight, self.bias, stride, tuple(padding[:-1]) + (0,), tuple(output_padding[:-1]) + (0,),
+                      self.groups, dilation)
             out[..., -1:] = edge[..., 2:3]
         return out
 
@@ -208,12 +246,16 @@ class TransferConv(nn.Module):
             return F.conv3d(t, w, self.bias, (1, 2, 2), (0, 1, 0))
 
         cpu = x.device.type == "cpu"
-        if cpu:
+        if cpu and self.wrap_x and CPU_PADDED_COPY and W >= 1:
             # oneDNN's (1, 3, 3) convolution of few channels runs 4x faster forward and backward
-            # in channels-last-3d; with the two layout copies the CPU training step's transfer
-            # convolution took 0.40 s instead of 0.70 s (C = 4, batch 4; issue 29). CUDA: cuDNN as is.
+            # in channels-last-3d (C = 4, batch 4; issue 29): the wrapped copy is written in that
+            # layout directly (one copy of the volume each way). CUDA: cuDNN on the volume as is.
+            out = unpadded_x(_CircularPadX.apply(x, 1, torch.channels_last_3d))
+        elif cpu:
             x = x.contiguous(memory_format=torch.channels_last_3d)
-        out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
+            out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
+        else:
+            out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
         if cpu:
             out = out.contiguous()
         return out.reshape(B, KC, *out.shape[2:])
@@ -222,8 +264,10 @@ class TransferConv(nn.Module):
         return f"channels={self.channels}, wrap_x={self.wrap_x}"
 
 
-def _depth_matrix(w: Tensor, d_in: int, stride: int, padding: int, transposed: bool, output_padding: int = 0):
-    """The band matrix of a convolution along D with a (k, 1, 1) kernel: ``(C_out·D_out, C_in·D_in)``.
+def _depth_matrix(w: Tensor, d_in: int, stride: int, padding: int, transposed: bool, output_padding: int = 0,
+                  d_major: bool = False):
+    """The band matrix of a convolution along D with a (k, 1, 1) kernel: ``(C_out·D_out, C_in·D_in)``
+    (``d_major``: ``(D_out·C_out, D_in·C_in)``, rows and columns ordered depth first).
 
     ``w``: the kernel, ``(C_out, C_in, k, 1, 1)`` (``(C_in, C_out, k, 1, 1)`` when ``transposed``).
     Entry ``(o·D_out + j, i·D_in + d)`` is the tap joining input row d to output row j: index
@@ -240,7 +284,8 @@ def _depth_matrix(w: Tensor, d_in: int, stride: int, padding: int, transposed: b
     inside = (tap >= 0) & (tap < k)
     band = w[:, :, :, 0, 0][:, :, tap.clamp(0, k - 1)] * inside  # (·, ·, D_out, D_in)
     band = band.transpose(0, 1) if transposed else band  # (C_out, C_in, D_out, D_in)
-    return band.permute(0, 2, 1, 3).reshape(band.shape[0] * d_out, band.shape[1] * d_in), d_out
+    band = band.permute(2, 0, 3, 1) if d_major else band.permute(0, 2, 1, 3)
+    return band.reshape(band.shape[0] * band.shape[1], band.shape[2] * band.shape[3]), d_out
 
 
 def _depth_as_matmul(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
@@ -251,6 +296,41 @@ def _depth_as_matmul(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, 
     band, d_out = _depth_matrix(w.to(x.dtype), D, stride, padding, transposed, output_padding)
     out = torch.matmul(band, x.reshape(B, C_in * D, H * W)).reshape(B, -1, d_out, H, W)
     return out if bias is None else out + bias.to(out.dtype).view(1, -1, 1, 1, 1)
+
+
+def _depth_d_major(t: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
+                   output_padding: int = 0) -> Tensor:
+    """The (k, 1, 1) convolution of a D-major volume ``t (B, D, C_in, H, W)`` (contiguous) as one
+    matrix product over its ``(D·C_in, H·W)`` view: ``(B, D', C_out, H, W)``, contiguous."""
+    B, D, C_in, H, W = t.shape
+    band, d_out = _depth_matrix(w.to(t.dtype), D, stride, padding, transposed, output_padding, d_major=True)
+    out = torch.matmul(band, t.reshape(B, D * C_in, H * W)).reshape(B, d_out, -1, H, W)
+    return out if bias is None else out + bias.to(out.dtype).view(1, 1, -1, 1, 1)
+
+
+def _depth_band(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
+                output_padding: int = 0) -> Tensor:
+    """The (k, 1, 1) convolution of ``x (B, C_in, D, H, W)`` as a band-matrix product in x's own
+    layout: a D-major volume (:func:`_d_major`) gives a D-major result, any other an NCDHW one."""
+    if not x.is_contiguous() and x.transpose(1, 2).is_contiguous():
+        return _depth_d_major(x.transpose(1, 2), w, bias, stride, padding, transposed, output_padding).transpose(1, 2)
+    return _depth_as_matmul(x.contiguous(), w, bias, stride, padding, transposed, output_padding)
+
+
+def _d_major(x: Tensor) -> Tensor:
+    """A volume ``(B, C, D, H, W)`` -> its D-major memory ``(B, D, C, H, W)``, contiguous (a view
+    when ``x`` is already D-major). In that layout a (1, 3, 3) convolution is a 2D convolution
+    over ``(B·D, C, H, W)``, BatchNorm a BatchNorm over ``(B·D, C, 1, H, W)`` (the same statistics)
+    and a (k, 1, 1) one a matrix product: no layout copies between the paper's blocks."""
+    return x.transpose(1, 2).contiguous()
+
+
+def _use_d_major(x: Tensor) -> bool:
+    # On the CPU oneDNN runs the (1, 3, 3) convolutions 2-2.5x faster forward and backward as 2D
+    # convolutions over the D-major volume than as 3D ones (the CPU training step, issue 29).
+    # CUDA keeps NCDHW and cuDNN. Under torch.compile too: AOT autograd traces the reshapes around
+    # the layout changes as views, and their backward then fails on the transposed gradients.
+    return CPU_D_MAJOR and x.device.type == "cpu" and x.ndim == 5 and not torch.compiler.is_compiling()
 
 
 def _depth_on_cpu(x: Tensor) -> bool:
@@ -271,7 +351,7 @@ class DepthConv3d(nn.Conv3d):
     def forward(self, x: Tensor) -> Tensor:
         if not _depth_on_cpu(x) or x.ndim != 5:
             return super().forward(x)
-        return _depth_as_matmul(x, self.weight, self.bias, self.stride[0], self.padding[0], False)
+        return _depth_band(x, self.weight, self.bias, self.stride[0], self.padding[0], False)
 
 
 class DepthConvTranspose3d(nn.ConvTranspose3d):
@@ -284,8 +364,7 @@ class DepthConvTranspose3d(nn.ConvTranspose3d):
     def forward(self, x: Tensor, output_size=None) -> Tensor:
         if not _depth_on_cpu(x) or x.ndim != 5 or output_size is not None:
             return super().forward(x, output_size)
-        return _depth_as_matmul(x, self.weight, self.bias, self.stride[0], self.padding[0], True,
-                                self.output_padding[0])
+        return _depth_band(x, self.weight, self.bias, self.stride[0], self.padding[0], True, self.output_padding[0])
 
 
 class SepConv3d(nn.Module):
@@ -316,6 +395,8 @@ class SepConv3d(nn.Module):
         self.bn2 = nn.BatchNorm3d(out_channels)
 
     def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
+        if _use_d_major(x):
+            return _d_major_block(self, x, residual)
         # in-place ELU: its backward needs only its output, so BN's output is not kept twice
         x = F.elu(self.bn1(self.spatial(x)), inplace=True)
         return _bn_skip_act(self.bn2(self.depth(x)), residual, F.elu)
@@ -345,10 +426,30 @@ class SepConvTranspose3d(nn.Module):
         self.bn2 = nn.BatchNorm3d(out_channels) if self.norm_act else None
 
     def forward(self, x: Tensor, residual: Optional[Tensor] = None) -> Tensor:
+        if _use_d_major(x):
+            return _d_major_block(self, x, residual)
         if not self.norm_act:
             return self.depth(self.spatial(x))
         x = F.elu(self.bn1(self.spatial(x)), inplace=True)
         return _bn_skip_act(self.bn2(self.depth(x)), residual, F.elu)
+
+
+def _d_major_block(m, x: Tensor, residual: Optional[Tensor]) -> Tensor:
+    """:class:`SepConv3d` / :class:`SepConvTranspose3d` ``m`` on a D-major volume (:func:`_d_major`):
+    the same modules and sums as its forward; the result is the D-major memory under the logical
+    ``(B, C_out, D', H', W')`` shape, so the next block reads it without a copy."""
+    B, C, D, H, W = x.shape
+    t = m.spatial(_d_major(x).reshape(B * D, C, 1, H, W))  # D folded into the batch: a 2D convolution
+    if m.bn1 is not None:
+        t = F.elu(m.bn1(t), inplace=True)  # BatchNorm over (B·D, C, 1, H, W): the same statistics
+    _, Co, _, Ho, Wo = t.shape
+    t = m.depth(t.reshape(B, D, Co, Ho, Wo).transpose(1, 2))  # D-major in, D-major out
+    if m.bn2 is None:
+        return t
+    Do = t.shape[2]
+    flat = t.transpose(1, 2).reshape(B * Do, Co, 1, Ho, Wo)  # a view: t is D-major
+    skip = None if residual is None else _d_major(residual).reshape(B * Do, Co, 1, Ho, Wo)
+    return _bn_skip_act(m.bn2(flat), skip, F.elu).reshape(B, Do, Co, Ho, Wo).transpose(1, 2)
 
 
 class Conv3dBlock(nn.Module):
