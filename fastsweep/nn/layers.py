@@ -10,6 +10,11 @@ backward (~0.6 GB per 3D convolution at the paper's sizes, batch 4, float32); he
 one transient copy of the output's gradient in the backward (autograd's ``CopySlices``). That is
 the CUDA path. On the CPU, where the slabs' slices cost more time than the copy costs memory, the
 padded copy is taken (``CPU_PADDED_COPY``; the tests run both).
+
+On the CPU the paper's blocks also keep their volumes D-major (``CPU_D_MAJOR``, :func:`_d_major`):
+a block's output is a ``(B, C, D, H, W)`` tensor whose memory is ``(B, D, C, H, W)``, which the
+next block reads as a batch of 2D maps without a copy. Anything else reads it as any other
+strided tensor (``.contiguous()`` gives NCDHW).
 """
 
 from __future__ import annotations
