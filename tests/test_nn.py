@@ -1185,15 +1185,14 @@ def test_d_major_blocks_equal_the_ncdhw_blocks(wrap_x, wrap_path, monkeypatch):
             p.data.normal_()
         for training in (True, False):
             x0 = torch.randn(shape, dtype=torch.float64)
-            out_shape = m.eval()(x0).shape if not training else None
+            with torch.no_grad():
+                y_shape = copy.deepcopy(m).eval()(x0).shape
             results = []
             for d_major, layout in ((False, "ncdhw"), (True, "ncdhw"), (True, "d-major")):
                 monkeypatch.setattr(layers, "CPU_D_MAJOR", d_major)
                 mi = copy.deepcopy(m).train(training)
                 x = x0.clone() if layout == "ncdhw" else x0.transpose(1, 2).contiguous().transpose(1, 2)
                 x.requires_grad_()
-                y_shape = out_shape or mi.eval()(x0).shape
-                mi.train(training)
                 r = (torch.randn(y_shape, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
                      .requires_grad_() if skip and mi.bn2 is not None else None)
                 y = mi(x, r)

@@ -59,6 +59,7 @@ class _CircularPadX(torch.autograd.Function):
     ``torch.cat`` of slices gives x's gradient as three full-size tensors summed (a zero-filled one
     per slice); here it is one copy of the middle plus the p wrapped columns added in place: half
     the time forward and backward at the CPU step's full-resolution sweep (16 x 4 x 16 x 64 x 256).
+    ``memory_format``: the padded copy's layout (x's gradient comes back contiguous).
     The backward is plain differentiable ops, so double backward works."""
 
     @staticmethod
@@ -256,10 +257,9 @@ class TransferConv(nn.Module):
             # in channels-last-3d (C = 4, batch 4; issue 29): the wrapped copy is written in that
             # layout directly (one copy of the volume each way). CUDA: cuDNN on the volume as is.
             out = unpadded_x(_CircularPadX.apply(x, 1, torch.channels_last_3d))
-        elif cpu:
-            x = x.contiguous(memory_format=torch.channels_last_3d)
-            out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
         else:
+            if cpu:
+                x = x.contiguous(memory_format=torch.channels_last_3d)
             out = _wrap_conv(x, padded, unpadded_x, 3, 2, 1) if self.wrap_x else padded(x)
         if cpu:
             out = out.contiguous()
@@ -293,33 +293,19 @@ def _depth_matrix(w: Tensor, d_in: int, stride: int, padding: int, transposed: b
     return band.reshape(band.shape[0] * band.shape[1], band.shape[2] * band.shape[3]), d_out
 
 
-def _depth_as_matmul(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
-                     output_padding: int = 0) -> Tensor:
-    """The (k, 1, 1) convolution of ``x (B, C_in, D, H, W)`` as one matrix product over the
-    flattened ``(C_in·D, H·W)`` volume (a view, no copy): the same sum as the convolution."""
-    B, C_in, D, H, W = x.shape
-    band, d_out = _depth_matrix(w.to(x.dtype), D, stride, padding, transposed, output_padding)
-    out = torch.matmul(band, x.reshape(B, C_in * D, H * W)).reshape(B, -1, d_out, H, W)
-    return out if bias is None else out + bias.to(out.dtype).view(1, -1, 1, 1, 1)
-
-
-def _depth_d_major(t: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
-                   output_padding: int = 0) -> Tensor:
-    """The (k, 1, 1) convolution of a D-major volume ``t (B, D, C_in, H, W)`` (contiguous) as one
-    matrix product over its ``(D·C_in, H·W)`` view: ``(B, D', C_out, H, W)``, contiguous."""
-    B, D, C_in, H, W = t.shape
-    band, d_out = _depth_matrix(w.to(t.dtype), D, stride, padding, transposed, output_padding, d_major=True)
-    out = torch.matmul(band, t.reshape(B, D * C_in, H * W)).reshape(B, d_out, -1, H, W)
-    return out if bias is None else out + bias.to(out.dtype).view(1, 1, -1, 1, 1)
-
-
 def _depth_band(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, padding: int, transposed: bool,
                 output_padding: int = 0) -> Tensor:
-    """The (k, 1, 1) convolution of ``x (B, C_in, D, H, W)`` as a band-matrix product in x's own
-    layout: a D-major volume (:func:`_d_major`) gives a D-major result, any other an NCDHW one."""
-    if not x.is_contiguous() and x.transpose(1, 2).is_contiguous():
-        return _depth_d_major(x.transpose(1, 2), w, bias, stride, padding, transposed, output_padding).transpose(1, 2)
-    return _depth_as_matmul(x.contiguous(), w, bias, stride, padding, transposed, output_padding)
+    """The (k, 1, 1) convolution of ``x (B, C_in, D, H, W)`` as one matrix product over the
+    flattened volume (a view, no copy) in x's own layout: ``(C_in·D, H·W)`` for NCDHW, ``(D·C_in,
+    H·W)`` for a D-major volume (:func:`_d_major`), whose result is D-major too. The same sum as
+    the convolution; ``(B, C_out, D', H, W)``."""
+    d_major = not x.is_contiguous() and x.transpose(1, 2).is_contiguous()
+    t = x.transpose(1, 2) if d_major else x.contiguous()
+    B, H, W = x.shape[0], x.shape[3], x.shape[4]
+    band, d_out = _depth_matrix(w.to(x.dtype), x.shape[2], stride, padding, transposed, output_padding, d_major)
+    out = torch.matmul(band, t.reshape(B, -1, H * W))
+    out = out.reshape(B, d_out, -1, H, W).transpose(1, 2) if d_major else out.reshape(B, -1, d_out, H, W)
+    return out if bias is None else out + bias.to(out.dtype).view(1, -1, 1, 1, 1)
 
 
 def _d_major(x: Tensor) -> Tensor:
@@ -348,7 +334,7 @@ def _depth_on_cpu(x: Tensor) -> bool:
 
 class DepthConv3d(nn.Conv3d):
     """``nn.Conv3d`` with a (k, 1, 1) kernel along D (the paper's 1×1×17), computed on the CPU as
-    one band-matrix product (:func:`_depth_as_matmul`; the same sum), elsewhere by the convolution.
+    one band-matrix product (:func:`_depth_band`; the same sum), elsewhere by the convolution.
 
     ``forward(x)``: ``(B, C_in, D, H, W)`` -> ``(B, C_out, D', H, W)``, as ``nn.Conv3d``.
     """
