@@ -422,8 +422,9 @@ def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[li
     training-mode BatchNorm — the result is far smaller than its terms, and its rounding error
     relative to the result says nothing about the arithmetic (it moved 30-fold between inputs 1e-3
     apart, and more between CPUs). The tolerance rule's scale for such a sum is Σ|terms|: here, for
-    every module holding parameters, the gradient of ``Σ |g| · module(|x|)`` (x its input, g its
-    output's gradient; the modules are linear in their parameters for a fixed input) and, for a
+    every module holding parameters, the gradient of ``Σ |g| · module(|x|, ...)`` (x its first
+    input, the others as it was called with them; g its output's gradient; the modules are linear
+    in their parameters for a fixed input) and, for a
     BatchNorm, ``Σ |g|·|x̂|`` and ``Σ |g|`` (x̂ normalised as its forward normalises: the batch's
     statistics in training mode, the running ones in eval mode).
 
@@ -437,13 +438,13 @@ def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[li
     """
     calls = []
 
-    def record(module, inputs, output):
-        rec = {"module": module, "x": inputs[0].detach()}
+    def record(module, inputs, kwargs, output):
+        rec = {"module": module, "x": inputs[0].detach(), "rest": (inputs[1:], kwargs)}
         calls.append(rec)
         output.register_hook(lambda g: rec.__setitem__("g", g.detach()))
 
     holders = [m for m in model.modules() if any(True for _ in m.parameters(recurse=False))]
-    hooks = [m.register_forward_hook(record) for m in holders]
+    hooks = [m.register_forward_hook(record, with_kwargs=True) for m in holders]
     try:
         params = list(model.parameters())
         grads = torch.autograd.grad(loss_of_model(model), params)
@@ -452,7 +453,7 @@ def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[li
             h.remove()
     terms = {}
     for rec in calls:
-        m, x, g = rec["module"], rec["x"], rec["g"].abs()
+        m, x, g, (args, kwargs) = rec["module"], rec["x"], rec["g"].abs(), rec["rest"]
         own = dict(m.named_parameters(recurse=False))
         if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
             dims = [0, *range(2, x.dim())]
@@ -465,7 +466,7 @@ def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[li
             parts = {"weight": (g * x_hat).sum(dims), "bias": g.sum(dims)}
         else:
             with torch.enable_grad():
-                parts = dict(zip(own, torch.autograd.grad((m(x.abs()) * g).sum(), list(own.values()),
+                parts = dict(zip(own, torch.autograd.grad((m(x.abs(), *args, **kwargs) * g).sum(), list(own.values()),
                                                           allow_unused=True)))
         for name, t in parts.items():
             if t is not None and name in own:

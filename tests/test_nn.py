@@ -1244,3 +1244,136 @@ def test_depth_convolutions_equal_the_convolutions(transposed):
         for name, a, r, r64, sc in zip(["out", "dx", "dw", "db"], run(ours, torch.float32), run(theirs, torch.float32),
                                        ref64, terms):
             tolerance_check(f"{name} D={D}", a, r, r64, scale=sc)
+
+
+def _transfer_sweep_run(net, f, g, bags: bool, monkeypatch):
+    monkeypatch.setattr(network_module, "CPU_BAGS", bags)
+    for p in net.transfer.parameters():
+        p.grad = None
+    x = f.clone().requires_grad_()
+    out = net.transfer_sweep(x)
+    out.backward(g)
+    return [out.detach(), x.grad, net.transfer.weight.grad.clone(), net.transfer.bias.grad.clone()]
+
+
+@pytest.mark.parametrize("wrap_x", [True, False])
+def test_cpu_bag_sweep_equals_the_sweep_then_the_transfer_conv(frame, wrap_x, monkeypatch):
+    """On the CPU, ops="fused" sweeps for the transfer convolution with the grid's taps kept as
+    bags (fastsweep.nn.bags, issue 29) straight into the grouped convolution's layout, wrapped
+    columns included: the same sums as the reference sweep then TransferConv. float64: equal to
+    rounding (outputs, the features', weight's and bias's gradients); float32: within the
+    tolerance rule of the float64 two steps (gradients judged against Σ|terms|); batch 1 and 3,
+    both column paddings."""
+    from fastsweep.reference.sweep_conv import sweep_conv_backward, sweep_conv_forward
+
+    rig, *_ = frame
+    net = make_net(rig)
+    net.transfer.wrap_x = wrap_x
+    h, w = (rig.cameras[0].image_size[0] + 1) // 2, (rig.cameras[0].image_size[1] + 1) // 2
+    for B in (1, 3):
+        gen = torch.Generator().manual_seed(B)
+        f = torch.randn((B, len(rig), net.base_channels, h, w), generator=gen, dtype=torch.float64)
+        n64 = copy.deepcopy(net).double()
+        out_shape = (B, len(rig) * net.base_channels, net.num_indices // 2, net.size[0] // 2, net.size[1] // 2)
+        g = torch.randn(out_shape, generator=gen, dtype=torch.float64)
+        ref64 = _transfer_sweep_run(n64, f, g, False, monkeypatch)
+        got64 = _transfer_sweep_run(n64, f, g, True, monkeypatch)
+        assert n64.sweep._bags is not None and n64.sweep._bags[1] is not None  # the bags ran
+        for name, a, r in zip(("out", "dF", "dW", "dB"), got64, ref64):
+            torch.testing.assert_close(a, r, rtol=1e-12, atol=1e-12, msg=f"float64 {name}, B={B}, wrap_x={wrap_x}")
+        # float32 against the float64 two steps; the scale of each gradient is its Σ|terms| (the
+        # same backward on |g|, |F|, |W|), as the op tests judge sweep_conv's
+        grid64 = n64.sweep.grid(torch.float64)[None]
+        W64, b64 = n64.transfer.weight.detach(), n64.transfer.bias.detach()
+        scales = sweep_conv_backward(g.abs(), f.abs(), grid64, W64.abs(), b64, wrap_x)
+        n32 = copy.deepcopy(net)
+        ref32 = _transfer_sweep_run(n32, f.float(), g.float(), False, monkeypatch)
+        got32 = _transfer_sweep_run(n32, f.float(), g.float(), True, monkeypatch)
+        out_scale = sweep_conv_forward(f.abs(), grid64, W64.abs(), b64.abs(), wrap_x)
+        for name, a, r, r64, s in zip(("out", "dF", "dW", "dB"), got32, ref32, ref64,
+                                      (out_scale, *scales)):
+            tolerance_check(f"{name} B={B}", a, r, r64, scale=s)
+
+
+def test_cpu_bag_sweep_edges(frame, monkeypatch):
+    """The bags' edges: non-finite features give what the reference gives (NaN and inf where it
+    has them); the bags follow an in-place change of the geometry; past MAX_ENTRIES, or under
+    inference-tensor buffers, the reference runs instead; the backward is differentiable again
+    (float64 gradcheck and gradgradcheck of bag_sweep on a small grid)."""
+    import fastsweep.nn.bags as bags_module
+    from fastsweep.nn.bags import SweepBags, bag_sweep
+    from fastsweep.reference.sweep import sweep_forward
+
+    rig, *_ = frame
+    net = make_net(rig).double()
+    h, w = (rig.cameras[0].image_size[0] + 1) // 2, (rig.cameras[0].image_size[1] + 1) // 2
+    f = torch.randn((2, len(rig), net.base_channels, h, w), dtype=torch.float64,
+                    generator=torch.Generator().manual_seed(0))
+    f[0, 1, 0, h // 2, w // 2] = float("inf")
+    f[1, 2, 1, 3, 4] = float("nan")
+    monkeypatch.setattr(network_module, "CPU_BAGS", False)
+    ref = net.transfer_sweep(f)
+    monkeypatch.setattr(network_module, "CPU_BAGS", True)
+    got = net.transfer_sweep(f)
+    assert ref.isnan().any() and (ref.isnan() == got.isnan()).all()
+    assert (ref.isinf() == got.isinf()).all()
+    fin = ref.isfinite()
+    torch.testing.assert_close(got[fin], ref[fin], rtol=1e-12, atol=1e-12)
+
+    f = f.nan_to_num(0.0, 0.0, 0.0)
+    first = net.sweep._bags[1]
+    with torch.no_grad():
+        net.sweep.inverse_depths.mul_(0.5)  # an in-place change of the geometry
+    got = net.transfer_sweep(f)
+    assert net.sweep._bags[1] is not first
+    monkeypatch.setattr(network_module, "CPU_BAGS", False)
+    torch.testing.assert_close(got, net.transfer_sweep(f), rtol=1e-12, atol=1e-12)
+
+    monkeypatch.setattr(network_module, "CPU_BAGS", True)
+    monkeypatch.setattr(bags_module, "MAX_ENTRIES", 1000)
+    net.sweep._bags = None
+    assert net.sweep.bags(h, w, 1, torch.float64) is None  # too large: the reference runs
+    monkeypatch.setattr(network_module, "CPU_BAGS", False)
+    ref = net.transfer_sweep(f)
+    monkeypatch.setattr(network_module, "CPU_BAGS", True)
+    torch.testing.assert_close(net.transfer_sweep(f), ref, rtol=0, atol=0)
+    monkeypatch.undo()
+
+    with torch.inference_mode():
+        inf_net = make_net(rig).double()  # buffers made under inference_mode: nothing can be kept
+        assert inf_net.sweep.bags(h, w, 1, torch.float64) is None
+        assert inf_net.transfer_sweep(f).shape == ref.shape
+
+    # on and past the border, NaN: the reference's taps; gradcheck of both directions
+    grid = torch.tensor([[[[[0.0, 0.0], [2.0, 1.0], [2.5, 1.5], [3.0, 2.0], [-0.5, 0.3], [3.2, 1.0], [-1.0, -1.0],
+                            [float("nan"), 1.0], [1.25, 0.75]]]]], dtype=torch.float64)  # (K=1, N=1, H=1, W=9, 2)
+    for pad in (0, 1):
+        bags = SweepBags(grid, 3, 4, pad)
+        x = torch.randn(2, 1, 2, 3, 4, dtype=torch.float64, requires_grad=True)
+        padded = torch.cat([grid[..., -pad:, :], grid, grid[..., :pad, :]], -2) if pad else grid
+        want = sweep_forward(x.detach(), padded[None])  # (B, C, 1, 1, W + 2 pad)
+        got = bag_sweep(x, bags)  # (K·..., B·C, 1, 1, W + 2 pad)
+        torch.testing.assert_close(got.reshape(2, 2, -1), want.reshape(2, 2, -1), rtol=0, atol=1e-15)
+        assert torch.autograd.gradcheck(lambda t: bag_sweep(t, bags), (x,))
+        assert torch.autograd.gradgradcheck(lambda t: bag_sweep(t, bags), (x,))
+
+
+def test_normal_head_channels_last_equals_nchw(monkeypatch):
+    """On the CPU the normal head runs channels-last (oneDNN's few-channel 3×3 convolutions, issue
+    29): the same sums as NCHW in float64 — the normals and every gradient, training mode."""
+    import fastsweep.nn.heads as heads
+
+    torch.manual_seed(0)
+    head = NormalHead(9, hidden=(6, 5), num_indices=8, size=(6, 16)).double()
+    x0 = torch.randn(2, 9, 6, 16, dtype=torch.float64)
+    index = torch.rand(2, 6, 16, dtype=torch.float64) * 7
+    g = torch.randn(2, 3, 6, 16, dtype=torch.float64)
+    results = []
+    for cl in (False, True):
+        monkeypatch.setattr(heads, "HEAD_CHANNELS_LAST", cl)
+        h = copy.deepcopy(head)
+        x = x0.clone().requires_grad_()
+        n = h(x, index)
+        results.append([n, *torch.autograd.grad(n, [x, *h.parameters()], g)])
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)

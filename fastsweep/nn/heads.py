@@ -31,6 +31,10 @@ def ray_frames(H: int, W: int, phi_max_deg: float = 45.0) -> Tensor:
     return torch.stack([east, down, ray]).permute(0, 3, 1, 2).float().contiguous()
 
 
+# On the CPU the head runs channels-last (see forward); False: as its input comes (NCHW).
+HEAD_CHANNELS_LAST = True
+
+
 class NormalHead(nn.Module):
     """A few 2D convolutions from the resampled features (and the index) to unit normals.
 
@@ -86,6 +90,10 @@ class NormalHead(nn.Module):
                 raise ValueError(f"index: expected shape {(B, H, W)}, got "
                                  f"{None if index is None else tuple(index.shape)}")
             x = torch.cat([x, (index / (self.num_indices - 1)).to(x.dtype)[:, None]], 1)
+        if x.device.type == "cpu" and HEAD_CHANNELS_LAST:
+            # oneDNN's 3x3 convolutions of these few channels run ~2x faster forward + backward in
+            # channels-last on the CPU (the training step, issue 29); the padded copies keep it
+            x = x.contiguous(memory_format=torch.channels_last)
         n = self.out(self.body(x))
         n = n.to(torch.promote_types(n.dtype, torch.float32))
         if self.frames is not None:

@@ -34,6 +34,7 @@ __all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "TransferConv", "D
 CPU_PADDED_COPY = True
 # On the CPU the paper's blocks keep their volumes D-major (see _d_major); False: NCDHW convolutions.
 CPU_D_MAJOR = True
+CPU_FOLD_LAYOUT = torch.channels_last
 
 
 def _fix_conv_edges(out: Tensor, x: Tensor, conv, kw: int, s: int, p: int) -> Tensor:
@@ -86,9 +87,10 @@ class _CircularPadX(torch.autograd.Function):
         return gx, None, None
 
 
-def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor:
+def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int, memory_format=None) -> Tensor:
     """A convolution of ``x`` whose last axis wraps around: ``padded(t)`` is it with zero padding p
-    along x, ``unpadded_x(t)`` without padding along x (kernel width kw, stride s)."""
+    along x, ``unpadded_x(t)`` without padding along x (kernel width kw, stride s).
+    ``memory_format``: the CPU padded copy's layout (default x's)."""
     if p == 0:
         return padded(x)
     W = x.shape[-1]
@@ -96,7 +98,7 @@ def _wrap_conv(x: Tensor, padded, unpadded_x, kw: int, s: int, p: int) -> Tensor
         # On the CPU the padded copy is the cheaper one: each slab's slices of x cost a zero-filled
         # gradient of x's full size in the backward (SliceBackward), and the stride-1 (1, 3, 3)
         # convolutions of the CPU training step ran 2x faster forward and backward this way (issue 29)
-        return unpadded_x(_CircularPadX.apply(x, p))
+        return unpadded_x(_CircularPadX.apply(x, p, memory_format))
     if W < 2 * kw + 2 * s:
         # too narrow for the edge slabs to stay apart: the padded copy is cheap at this size
         return unpadded_x(x.index_select(-1, torch.arange(-p, W + p, device=x.device) % W))
@@ -170,8 +172,9 @@ class WrapConv3d(_WrapConv, nn.Conv3d):
 
         if not self.wrap_x:
             return padded(x.squeeze(2)).unsqueeze(2)
-        return _wrap_conv(x.squeeze(2), padded, lambda u: F.conv2d(u, w, self.bias, s, (p[0], 0), d, self.groups),
-                          self.kernel_size[-1], s[-1], p[-1]).unsqueeze(2)
+        out = _wrap_conv(x.squeeze(2), padded, lambda u: F.conv2d(u, w, self.bias, s, (p[0], 0), d, self.groups),
+                         self.kernel_size[-1], s[-1], p[-1], CPU_FOLD_LAYOUT)
+        return out.contiguous().unsqueeze(2)
 
 
 class WrapConvTranspose3d(nn.ConvTranspose3d):
@@ -226,7 +229,9 @@ class TransferConv(nn.Module):
     is the one place a fused ``fs.sweep_conv(features, weight, bias, ...)`` replaces them.
 
     ``forward(S)``: ``(B, K·C, N, H, W)`` (any float dtype, camera-major channels) ->
-    ``(B, K·C, N, ceil(H/2), ceil(W/2))``.
+    ``(B, K·C, N, ceil(H/2), ceil(W/2))``. ``forward(x, batch=B)``: the same output from the
+    volume as :func:`fastsweep.nn.bags.bag_sweep` lays it out, ``(K, B·C, N, H, W + 2p)`` in
+    ``channels_last_3d`` with its p wrapped columns each side (p = 1 with ``wrap_x``, else 0).
     """
 
     def __init__(self, channels: int, wrap_x: bool = True):
@@ -237,7 +242,9 @@ class TransferConv(nn.Module):
         self.weight = nn.Parameter(proto.weight.detach().clone())
         self.bias = nn.Parameter(proto.bias.detach().clone())
 
-    def forward(self, S: Tensor) -> Tensor:
+    def forward(self, S: Tensor, batch: Optional[int] = None) -> Tensor:
+        if batch is not None:
+            return self._forward_grouped(S, batch)
         C = self.channels
         if S.ndim != 5 or S.shape[1] % C:
             raise ValueError(f"S: expected a swept volume (B, K·{C}, N, H, W), got {tuple(S.shape)}")
@@ -264,6 +271,17 @@ class TransferConv(nn.Module):
         if cpu:
             out = out.contiguous()
         return out.reshape(B, KC, *out.shape[2:])
+
+    def _forward_grouped(self, x: Tensor, batch: int) -> Tensor:
+        # forward(x, batch=B), the CPU step's form (fastsweep.nn.bags.bag_sweep): x (K, B·C, N, H,
+        # W + 2p) in channels_last_3d, batch element b in channels b·C .., with p = 1 wrapped
+        # columns each side (wrap_x) or p = 0. One convolution of B groups (the same weight in
+        # each) reads the bags' rows as they are, and its input gradient comes back in that layout.
+        B, C = int(batch), self.channels
+        w = self.weight[:, :, None].repeat(B, 1, 1, 1, 1)
+        out = F.conv3d(x, w, self.bias.repeat(B), (1, 2, 2), (0, 1, 0 if self.wrap_x else 1), groups=B)
+        K, _, N, H2, W2 = out.shape
+        return out.reshape(K, B, C, N, H2, W2).transpose(0, 1).reshape(B, K * C, N, H2, W2)
 
     def extra_repr(self) -> str:
         return f"channels={self.channels}, wrap_x={self.wrap_x}"

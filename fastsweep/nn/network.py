@@ -47,6 +47,7 @@ from fastsweep.reference import sweep as _ref_sweep
 from fastsweep.cameras import Rig
 from fastsweep.geometry import inverse_depths
 
+from .bags import bag_sweep
 from .confidence import SoftArgmaxConfidence
 from .heads import NormalHead
 from .inputs import check_grey, standardize_images
@@ -62,6 +63,10 @@ __all__ = ["OmniMVSNet", "OmniMVSOutput", "FeatureExtractor", "Hourglass3d", "AR
 # half-resolution sweep (fastsweep <= 0.1.0), 2 = OmniMVS's layout (issue 18). A checkpoint of
 # another layout cannot load into this one (fastsweep.checkpoint refuses it by name).
 ARCH_VERSION = 2
+# On the CPU, ops="fused" sweeps for the transfer convolution with the grid's taps kept as bags
+# (fastsweep.nn.bags: 4-6x faster forward + backward than the reference sweep and padded copy it
+# replaces); False: the reference sweep, then TransferConv (the tests run both).
+CPU_BAGS = True
 VARIANTS = ("paper", "omnimvs")
 _OPS = ("fused", "reference")
 # the encoder levels' reductions against the output (D, H, W), and their channels in units of C
@@ -385,6 +390,16 @@ class OmniMVSNet(nn.Module):
             raise ValueError("normals: True needs a network built with normals=True (it has no normal head)")
         return bool(normals)
 
+    def _cpu_bags(self, features: Tensor):
+        # the CPU sweep + transfer convolution as bags (fastsweep.nn.bags): ops="fused", a float32
+        # or float64 volume, outside torch.compile (which traces the registered ops)
+        if not (CPU_BAGS and self.transfer is not None and self.ops == "fused" and features.device.type == "cpu"
+                and features.dtype in (torch.float32, torch.float64) and self.sweep.out_dtype in (None, features.dtype)
+                and features.shape[0] > 0 and not torch.compiler.is_compiling() and not backend.use_triton(features)):
+            return None
+        h, w = features.shape[-2:]
+        return self.sweep.bags(h, w, 1 if self.transfer.wrap_x else 0, features.dtype)
+
     def transfer_sweep(self, features: Tensor) -> Tensor:
         """The swept volume the hourglass reads: features ``(B, K, C, h/2, w/2)`` ->
         ``(B, K·C, D/2, H/2, W/2)``.
@@ -392,7 +407,10 @@ class OmniMVSNet(nn.Module):
         ``transfer=True``: the sweep at ``(H, W)`` then :class:`TransferConv`. With ``ops="fused"``
         and the Triton kernels (CUDA, or ``FASTSWEEP_BACKEND=triton``) the two are one op,
         :func:`fastsweep.sweep_conv` on the packed rig: the full-resolution volume is never written
-        or kept for the backward. On the CPU the reference runs the two steps (the same sum).
+        or kept for the backward. On the CPU (float32 / float64) the grid's taps, kept as bags,
+        sweep straight into the layout the transfer convolution reads, with its wrapped columns
+        (:mod:`fastsweep.nn.bags`, ``TransferConv(x, batch=B)``): the same sums as the
+        reference's two steps, which ``ops="reference"`` runs.
         ``transfer=False``: the sweep straight at ``(H/2, W/2)``, on the output's pixels ``(2y, 2x)``.
         """
         fused_op = (self.transfer is not None and self.ops == "fused"
@@ -402,6 +420,12 @@ class OmniMVSNet(nn.Module):
                 sw = self.sweep
                 return sweep_conv_packed(features, self.transfer.weight, self.transfer.bias, sw.cameras,
                                          sw.inverse_depths, sw.rays, wrap_x=self.transfer.wrap_x)
+        bags = self._cpu_bags(features)
+        if bags is not None:
+            with _scope("fastsweep.sweep"):
+                x = bag_sweep(features, bags)
+            with _scope("fastsweep.transfer_conv"):
+                return self.transfer(x, batch=features.shape[0])
         with _scope("fastsweep.sweep"):
             if self.ops == "fused":
                 S = self.sweep(features)

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 from torch import Tensor, nn
 
 from fastsweep import backend, checks
 from fastsweep.cameras import Rig
 from fastsweep.geometry import equirect_rays, feature_pixel_divisors
+from fastsweep.nn.bags import SweepBags, build_bags
 from fastsweep.ops import sweep as _sweep
 from fastsweep.ops.sweep import sweep_packed
 from fastsweep.packed_rig import FEATURE_PIXELS, IMAGE_SIZE, INTRINSICS, SAVED_INTRINSICS, STRIDE
@@ -69,6 +72,7 @@ class SphericalSweep(nn.Module):
         rays = equirect_rays(*size, phi, dtype=torch.float64)[::r, ::r].contiguous()
         self.register_buffer("rays", rays, persistent=False)
         self._grid = None  # (key, grid): the CPU reference's grid
+        self._bags = None  # (key, SweepBags or None): the CPU sweep's bags of that grid
 
     def _save_to_state_dict(self, destination, prefix, keep_vars):
         super()._save_to_state_dict(destination, prefix, keep_vars)
@@ -95,7 +99,7 @@ class SphericalSweep(nn.Module):
     def _apply(self, fn, recurse=True):
         # follow device moves, ignore dtype casts: float64 geometry is what the kernels project
         geometry = {n: self._buffers[n] for n in _GEOMETRY}
-        self._grid = None
+        self._grid = self._bags = None
         super()._apply(fn, recurse)
         for n, t in geometry.items():
             moved = self._buffers[n]
@@ -117,14 +121,38 @@ class SphericalSweep(nn.Module):
         geometry = (self.cameras, self.inverse_depths, self.rays)
         if torch.compiler.is_compiling():
             return grid_from_packed(*geometry, dtype=dtype)
-        if any(t.is_inference() for t in geometry):
+        key = self._cache_key(dtype)
+        if key is None:
             with torch.inference_mode(False):
                 return grid_from_packed(*geometry, dtype=dtype)
-        key = (self.cameras.device, dtype, *((id(t), t._version) for t in geometry))
         if self._grid is None or self._grid[0] != key:
             with torch.inference_mode(False):
                 self._grid = (key, grid_from_packed(*geometry, dtype=dtype))
         return self._grid[1]
+
+    def _cache_key(self, dtype: torch.dtype):
+        # what the grid (and its bags) are kept under: the buffers' identity and versions (an
+        # in-place rewrite bumps the version); None where nothing can be kept (under compile, or
+        # inference-tensor buffers, which carry no version counter)
+        geometry = (self.cameras, self.inverse_depths, self.rays)
+        if torch.compiler.is_compiling() or any(t.is_inference() for t in geometry):
+            return None
+        return (self.cameras.device, dtype, *((id(t), t._version) for t in geometry))
+
+    def bags(self, h: int, w: int, pad: int, dtype: torch.dtype = torch.float32) -> Optional[SweepBags]:
+        """The :meth:`grid`'s taps as bags (:mod:`fastsweep.nn.bags`) for ``(h, w)`` feature maps,
+        wrapped by ``pad`` columns each side: what the CPU training step sweeps with. Kept while
+        the grid is; None where they would be too large (:data:`fastsweep.nn.bags.MAX_ENTRIES`)
+        or could not be kept (building them costs more than the reference's sweep)."""
+        key = self._cache_key(dtype)
+        if key is None:
+            return None
+        key = (*key, h, w, pad)
+        if self._bags is None or self._bags[0] != key:
+            grid = self.grid(dtype)
+            with torch.inference_mode(False):
+                self._bags = (key, build_bags(grid, h, w, pad))
+        return self._bags[1]
 
     def forward(self, features) -> Tensor:
         F = checks.sweep_features(features)
