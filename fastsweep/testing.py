@@ -15,7 +15,7 @@ from typing import Optional, Sequence, Union
 
 import torch
 
-__all__ = ["max_err", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases", "confidence_check",
+__all__ = ["max_err", "outputs_check", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases", "confidence_check",
            "masked_prefixes", "confidence_forward_reports", "confidence_scales", "confidence_dV_scale",
            "confidence_saved_maps", "parameter_gradient_scales", "gradients_check"]
 
@@ -504,4 +504,34 @@ def gradients_check(names, grads, grads_same_dtype, grads64, scales, factor: flo
         if not err <= factor * ref_worst:
             raise AssertionError(f"gradient of {name}: {err:.2e} of its terms > {factor:g} x {ref_worst:.2e} "
                                  f"(the reference's worst in the same dtype)")
+    return ref_worst
+
+
+def outputs_check(name, out, out_same_dtype, out64, factor: float = 2.0) -> float:
+    """The tolerance rule for a whole network's outputs computed two ways in one dtype (the fused
+    and reference paths, a compiled graph and eager): the tensor's worst error against the
+    float64 run is at most ``factor`` times the same-dtype reference run's worst, plus one unit
+    in the last place of the tensor's largest value. Per tensor, as :func:`gradients_check`,
+    because an output is carried through thirty layers whose sums the two paths order otherwise:
+    at one element the reference's own error can be accidentally tiny (a pixel whose expectation
+    is 4e-4 was off by 3e-9 in one path and 1.5e-7 in the other, while both paths' worst errors
+    over the map were 5.4e-6 and 5.9e-6), so a per-element bound (:func:`tolerance_check`, the op
+    tests' rule) would judge the rounding's luck. Absolute, since these outputs are positions
+    (index, expectation), probabilities, entropies and unit vectors whose errors come from the
+    cost volume's, not from their own size. NaN must be where the float64 run has it.
+
+    Returns:
+        The reference's worst error (the bound is ``factor`` times it plus the ulp).
+    """
+    a, r, r64 = (t.detach().double() for t in (out, out_same_dtype, out64))
+    for t, what in ((a, "output"), (r, "same-dtype reference")):
+        if not torch.equal(t.isnan(), r64.isnan()):
+            raise AssertionError(f"{name}: NaN pattern of the {what} differs from the float64 run")
+    fin = r64.isfinite()
+    ref_worst = float((r - r64)[fin].abs().max()) if fin.any() else 0.0
+    err = float((a - r64)[fin].abs().max()) if fin.any() else 0.0
+    ulp = float(torch.finfo(out.dtype).eps) * (float(r64[fin].abs().max()) if fin.any() else 0.0)
+    if not err <= factor * ref_worst + ulp:
+        raise AssertionError(f"{name}: worst error {err:.3e} > {factor:g} x {ref_worst:.3e} (the same-dtype "
+                             f"reference's worst) + {ulp:.1e}")
     return ref_worst

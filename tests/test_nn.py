@@ -19,7 +19,7 @@ import fastsweep as fs
 import fastsweep.nn.network as network_module
 import fastsweep.nn.resample as resample_module
 from conftest import tolerance_check
-from fastsweep.testing import gradients_check, parameter_gradient_scales
+from fastsweep.testing import gradients_check, outputs_check, parameter_gradient_scales
 from fastsweep import synthetic
 from fastsweep.checkpoint import load_checkpoint, load_model, save_checkpoint
 from fastsweep.models import convert_omnimvs, omnimvs_config
@@ -870,7 +870,7 @@ def test_fused_and_reference_agree(frame):
     out_64 = outputs[0]
     out_f, g_f = run(fused)
     for name, a, r, r64 in zip(OmniMVSOutput._fields, out_f, out_r, out_64):
-        tolerance_check(name, a, r, r64, **({"dims": 1} if name == "normals" else {}))
+        assert 0 < outputs_check(name, a, r, r64) < 1e-3  # float32 rounding, not a broken reference
     # Parameter gradients. In float64 the fused ops (their explicit backward formulas) and
     # autograd through the references are one computation: equal to float64 rounding, tensor by
     # tensor (the wiring and the formulas, exactly). In float32 a parameter's gradient is a sum
@@ -1091,9 +1091,9 @@ def test_compile_fullgraph(frame, monkeypatch):
     outputs = []
     g_64, terms = parameter_gradient_scales(eager64, lambda m: paper_loss(outputs.append(m(images.double(), masks))
                                                                           or outputs[-1], gt))
-    # the compiled graph may order sums otherwise: held to the tolerance rule against float64
+    # the compiled graph may order sums otherwise: held to the outputs' rule against float64
     for name, a, b, b64 in zip(OmniMVSOutput._fields, out_c, out_e, outputs[0]):
-        tolerance_check(name, a, b, b64, **({"dims": 1} if name == "normals" else {}))
+        outputs_check(name, a, b, b64)
     gradients_check([n for n, _ in net.named_parameters()], g_c, g_e, g_64, terms)
 
 
@@ -1138,15 +1138,20 @@ def test_casting_the_network_keeps_its_sampling_geometry(frame):
         assert torch.equal(u, v), name
 
 
-def test_inference_mode_after_loading(frame, tmp_path):
+def test_inference_mode_after_loading(frame, tmp_path, monkeypatch):
     """Issue 16, item 12: a loaded network run under torch.inference_mode() (its CPU sweep grid
     then cached as an inference tensor), and one loaded under inference_mode (buffers without
-    version counters), both run; the first then still trains (its grid is an ordinary tensor)."""
+    version counters), both run; the first then still trains (its grid is an ordinary tensor).
+    The second cannot keep its CPU sweep's bags (fastsweep.nn.bags), so it sweeps as the
+    reference does: bit for bit what the network gives with the bags switched off."""
     rig, images, masks, gt = frame
     path = save_checkpoint(tmp_path / "m.pt", make_net(rig), step=1)
     net, _ = load_model(path)
     with torch.no_grad():
         want = net(images, masks).index
+        monkeypatch.setattr(network_module, "CPU_BAGS", False)
+        want_reference_sweep = net(images, masks).index
+        monkeypatch.undo()
     net, _ = load_model(path)
     with torch.inference_mode():
         got = net(images, masks).index
@@ -1157,8 +1162,9 @@ def test_inference_mode_after_loading(frame, tmp_path):
     with torch.inference_mode():
         loaded, _ = load_model(path)
         assert loaded.sweep.cameras.is_inference()
-        assert torch.equal(loaded(images, masks).index, want)
-        assert torch.equal(loaded(images, masks).index, want)
+        assert torch.equal(loaded(images, masks).index, want_reference_sweep)
+        assert torch.equal(loaded(images, masks).index, want_reference_sweep)
+    torch.testing.assert_close(want_reference_sweep, want, rtol=1e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize("wrap_x", [True, False])

@@ -281,3 +281,27 @@ def test_parameter_gradient_scales_are_sums_of_absolute_terms():
     torch.testing.assert_close(scales[1], g_conv.abs().sum((0, 2, 3)) + 0.5 * 2 * 5 * 6)
     assert all((s >= g.abs() - 1e-12).all() for s, g in zip(scales, grads))  # |Σ t| <= Σ |t|
     assert (scales[1] > 10 * grads[1].abs()).all()  # a bias before BatchNorm: terms that cancel
+
+
+def test_outputs_rule_judges_worst_against_worst():
+    """fastsweep.testing.outputs_check, the whole network's outputs computed two ways: an element
+    where the same-dtype reference is accidentally exact excuses nothing and condemns nothing
+    (the worst errors are compared); an error past twice the reference's worst fails, one within
+    it passes; a NaN where the float64 run has none fails."""
+    from fastsweep.testing import outputs_check
+
+    g = torch.Generator().manual_seed(0)
+    r64 = torch.rand(4, 64, 256, generator=g, dtype=torch.float64) * 31
+    ref = r64 + torch.randn(r64.shape, generator=g, dtype=torch.float64) * 1e-6  # the reference's rounding
+    out = r64 + torch.randn(r64.shape, generator=g, dtype=torch.float64) * 1e-6  # another path's
+    ref[0, 0, 0] = r64[0, 0, 0]  # exact there by luck: the other path's ordinary error there is fine
+    worst = outputs_check("index", out.float(), ref.float(), r64)
+    assert worst > 0
+    bad = out.clone()
+    bad[1, 2, 3] += 3 * worst
+    with pytest.raises(AssertionError, match=r"index: worst error .* > 2 x"):
+        outputs_check("index", bad.float(), ref.float(), r64)
+    nan = out.clone()
+    nan[0, 1, 1] = float("nan")
+    with pytest.raises(AssertionError, match="NaN pattern of the output"):
+        outputs_check("index", nan.float(), ref.float(), r64)

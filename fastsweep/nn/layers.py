@@ -321,7 +321,9 @@ def _depth_band(x: Tensor, w: Tensor, bias: Optional[Tensor], stride: int, paddi
     t = x.transpose(1, 2) if d_major else x.contiguous()
     B, H, W = x.shape[0], x.shape[3], x.shape[4]
     band, d_out = _depth_matrix(w.to(x.dtype), x.shape[2], stride, padding, transposed, output_padding, d_major)
-    out = torch.matmul(band, t.reshape(B, -1, H * W))
+    # bmm of the expanded band: torch.matmul of a matrix and a batch copies the batch transposed
+    # ((B, H·W, C·D), forward and backward) to fold it into one product; 1.4-3x slower (issue 29)
+    out = torch.bmm(band.expand(B, *band.shape), t.reshape(B, -1, H * W))
     out = out.reshape(B, d_out, -1, H, W).transpose(1, 2) if d_major else out.reshape(B, -1, d_out, H, W)
     return out if bias is None else out + bias.to(out.dtype).view(1, -1, 1, 1, 1)
 

@@ -114,9 +114,11 @@ class FeatureExtractor(nn.Module):
             return self.out(self.blocks(self.stem(x)))
         # oneDNN runs these convolutions of few channels about 4x faster forward and backward in
         # channels-last (C = 4: 10 ms instead of 49 ms per 3x3 convolution at batch 16, issue 29);
-        # BatchNorm and ReLU keep the layout, so only the input and the output change it
-        y = self.out(self.blocks(self.stem(x.contiguous(memory_format=torch.channels_last))))
-        return y.contiguous()
+        # BatchNorm and ReLU keep the layout, so only the stem's output and the end change it. (A
+        # grey input has one channel: its channels-last strides are its NCHW ones, and the stem's
+        # output would come back NCHW, so the layout is set after the stem.)
+        y = self.stem(x).contiguous(memory_format=torch.channels_last)
+        return self.out(self.blocks(y)).contiguous()
 
 
 class EncoderStage(nn.Module):
