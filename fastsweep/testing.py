@@ -518,7 +518,9 @@ def outputs_check(name, out, out_same_dtype, out64, factor: float = 2.0) -> floa
     over the map were 5.4e-6 and 5.9e-6), so a per-element bound (:func:`tolerance_check`, the op
     tests' rule) would judge the rounding's luck. Absolute, since these outputs are positions
     (index, expectation), probabilities, entropies and unit vectors whose errors come from the
-    cost volume's, not from their own size. NaN must be where the float64 run has it.
+    cost volume's, not from their own size. NaN must be where the float64 run has it, and an
+    infinite value equal to it. (The rule bounds each tensor's worst error, not where it lies:
+    the ops' own tests bound each element.)
 
     Returns:
         The reference's worst error (the bound is ``factor`` times it plus the ulp).
@@ -527,6 +529,10 @@ def outputs_check(name, out, out_same_dtype, out64, factor: float = 2.0) -> floa
     for t, what in ((a, "output"), (r, "same-dtype reference")):
         if not torch.equal(t.isnan(), r64.isnan()):
             raise AssertionError(f"{name}: NaN pattern of the {what} differs from the float64 run")
+    inf = r64.isinf()
+    for t, what in ((a, "output"), (r, "same-dtype reference")):
+        if not torch.equal(t[inf], r64[inf]):
+            raise AssertionError(f"{name}: the {what} differs from the float64 run where that is infinite")
     fin = r64.isfinite()
     ref_worst = float((r - r64)[fin].abs().max()) if fin.any() else 0.0
     err = float((a - r64)[fin].abs().max()) if fin.any() else 0.0

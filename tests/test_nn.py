@@ -1295,6 +1295,7 @@ def test_cpu_bag_sweep_equals_the_sweep_then_the_transfer_conv(frame, wrap_x, mo
         n32 = copy.deepcopy(net)
         ref32 = _transfer_sweep_run(n32, f.float(), g.float(), False, monkeypatch)
         got32 = _transfer_sweep_run(n32, f.float(), g.float(), True, monkeypatch)
+        assert n32.sweep._bags is not None and n32.sweep._bags[1] is not None  # the float32 bags ran
         out_scale = sweep_conv_forward(f.abs(), grid64, W64.abs(), b64.abs(), wrap_x)
         for name, a, r, r64, s in zip(("out", "dF", "dW", "dB"), got32, ref32, ref64,
                                       (out_scale, *scales)):
@@ -1328,6 +1329,14 @@ def test_cpu_bag_sweep_edges(frame, monkeypatch):
 
     f = f.nan_to_num(0.0, 0.0, 0.0)
     first = net.sweep._bags[1]
+    for _ in range(2):  # a replaced buffer (its successor may reuse the freed id) is another geometry
+        net.sweep.inverse_depths = net.sweep.inverse_depths * 0.5
+        got = net.transfer_sweep(f)
+        assert net.sweep._bags[1] is not first
+        first = net.sweep._bags[1]
+        monkeypatch.setattr(network_module, "CPU_BAGS", False)
+        torch.testing.assert_close(got, net.transfer_sweep(f), rtol=1e-12, atol=1e-12)
+        monkeypatch.setattr(network_module, "CPU_BAGS", True)
     with torch.no_grad():
         net.sweep.inverse_depths.mul_(0.5)  # an in-place change of the geometry
     got = net.transfer_sweep(f)

@@ -19,6 +19,21 @@ from fastsweep.reference.sweep import grid_from_packed, pack_rig
 _GEOMETRY = ("cameras", "inverse_depths", "rays")
 
 
+def _same_key(a: tuple, b: tuple) -> bool:
+    """Cache keys of :meth:`SphericalSweep._cache_key` (plus plain values) are equal: the same
+    buffer objects at the same versions (tensors compared by ``is``, never elementwise)."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b):
+        if isinstance(x, tuple):
+            if not (isinstance(y, tuple) and len(x) == len(y)
+                    and all(t is u and v == z for (t, v), (u, z) in zip(x, y))):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
 class SphericalSweep(nn.Module):
     """Sweep K fisheye feature maps onto spheres around the rig centre (SPEC §2.1).
 
@@ -125,19 +140,20 @@ class SphericalSweep(nn.Module):
         if key is None:
             with torch.inference_mode(False):
                 return grid_from_packed(*geometry, dtype=dtype)
-        if self._grid is None or self._grid[0] != key:
+        if self._grid is None or not _same_key(self._grid[0], key):
             with torch.inference_mode(False):
                 self._grid = (key, grid_from_packed(*geometry, dtype=dtype))
         return self._grid[1]
 
     def _cache_key(self, dtype: torch.dtype):
-        # what the grid (and its bags) are kept under: the buffers' identity and versions (an
+        # what the grid (and its bags) are kept under: the buffers themselves (compared by
+        # identity: a replaced buffer's id can be reused by its successor) and their versions (an
         # in-place rewrite bumps the version); None where nothing can be kept (under compile, or
         # inference-tensor buffers, which carry no version counter)
         geometry = (self.cameras, self.inverse_depths, self.rays)
         if torch.compiler.is_compiling() or any(t.is_inference() for t in geometry):
             return None
-        return (self.cameras.device, dtype, *((id(t), t._version) for t in geometry))
+        return (self.cameras.device, dtype, tuple((t, t._version) for t in geometry))
 
     def bags(self, h: int, w: int, pad: int, dtype: torch.dtype = torch.float32) -> Optional[SweepBags]:
         """The :meth:`grid`'s taps as bags (:mod:`fastsweep.nn.bags`) for ``(h, w)`` feature maps,
@@ -148,7 +164,7 @@ class SphericalSweep(nn.Module):
         if key is None:
             return None
         key = (*key, h, w, pad)
-        if self._bags is None or self._bags[0] != key:
+        if self._bags is None or not _same_key(self._bags[0], key):
             grid = self.grid(dtype)
             with torch.inference_mode(False):
                 self._bags = (key, build_bags(grid, h, w, pad))
