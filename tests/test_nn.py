@@ -1392,3 +1392,27 @@ def test_normal_head_channels_last_equals_nchw(monkeypatch):
         results.append([n, *torch.autograd.grad(n, [x, *h.parameters()], g)])
     for a, b in zip(*results):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)
+
+
+def test_band_convolutions_are_bitwise_reproducible_on_two_threads():
+    """The CPU's band-matrix depth convolutions (issue 29) give the same bits every time at a
+    fixed thread count: the kernel's taps are placed by a one-hot product, whose backward is a
+    plain sum; indexing the kernel by tap had a backward (index_put_ with accumulation) that adds
+    with atomics on several threads, and at two threads five of six calls on these inputs (the
+    shipped recipe's stride-2 block at level 1, D-major) gave another weight gradient."""
+    from fastsweep.nn.layers import DepthConv3d
+
+    torch.manual_seed(0)
+    m = DepthConv3d(16, 16, (17, 1, 1), stride=(2, 1, 1), padding=(8, 0, 0), bias=False)
+    x = torch.randn(4, 16, 16, 16, 64).transpose(1, 2).contiguous().transpose(1, 2)  # D-major
+    g = torch.randn(4, 8, 16, 16, 64).transpose(1, 2)  # the D-major output's gradient
+    n = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = [torch.autograd.grad(m(x), m.weight, g)[0] for _ in range(6)]
+    finally:
+        torch.set_num_threads(n)
+    assert all(torch.equal(grads[0], q) for q in grads[1:])
+    # and the same sum as the convolution
+    torch.testing.assert_close(grads[0], torch.autograd.grad(F.conv3d(x, m.weight, None, (2, 1, 1), (8, 0, 0)),
+                                                             m.weight, g)[0], rtol=1e-4, atol=1e-3)

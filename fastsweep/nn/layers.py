@@ -304,8 +304,12 @@ def _depth_matrix(w: Tensor, d_in: int, stride: int, padding: int, transposed: b
     j = torch.arange(d_out, device=w.device)[:, None]
     d = torch.arange(d_in, device=w.device)[None]
     tap = j - stride * d + padding if transposed else d - stride * j + padding
-    inside = (tap >= 0) & (tap < k)
-    band = w[:, :, :, 0, 0][:, :, tap.clamp(0, k - 1)] * inside  # (·, ·, D_out, D_in)
+    # the taps placed by a one-hot product, not by indexing w with tap: the backward of that
+    # indexing (index_put_ with accumulation) adds with atomics on several CPU threads, in an order
+    # that changes from run to run (the same inputs gave another depth-kernel gradient in five of
+    # six calls at two threads); the product's backward is a plain sum over (D_out, D_in)
+    onehot = (tap[None] == torch.arange(k, device=w.device)[:, None, None]).to(w.dtype)  # (k, D_out, D_in)
+    band = (w[:, :, :, 0, 0, None, None] * onehot).sum(2)  # (·, ·, D_out, D_in)
     band = band.transpose(0, 1) if transposed else band  # (C_out, C_in, D_out, D_in)
     band = band.permute(2, 0, 3, 1) if d_major else band.permute(0, 2, 1, 3)
     return band.reshape(band.shape[0] * band.shape[1], band.shape[2] * band.shape[3]), d_out
