@@ -15,9 +15,9 @@ from typing import Optional, Sequence, Union
 
 import torch
 
-__all__ = ["max_err", "outputs_check", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases", "confidence_check",
-           "masked_prefixes", "confidence_forward_reports", "confidence_scales", "confidence_dV_scale",
-           "confidence_saved_maps", "parameter_gradient_scales", "gradients_check"]
+__all__ = ["max_err", "outputs_check", "tolerance_check", "tolerance_report", "REL_FLOOR", "confidence_cases",
+           "confidence_check", "masked_prefixes", "confidence_forward_reports", "confidence_scales",
+           "confidence_dV_scale", "confidence_saved_maps", "parameter_gradient_scales", "gradients_check"]
 
 # 32 float32 units of the element's scale: a float32 kernel's chunked online sums differ from the
 # reference's reduction order by up to 13 units (measured under the interpreter, whose tl.sum adds
@@ -466,8 +466,8 @@ def parameter_gradient_scales(model: torch.nn.Module, loss_of_model) -> tuple[li
             parts = {"weight": (g * x_hat).sum(dims), "bias": g.sum(dims)}
         else:
             with torch.enable_grad():
-                parts = dict(zip(own, torch.autograd.grad((m(x.abs(), *args, **kwargs) * g).sum(), list(own.values()),
-                                                          allow_unused=True)))
+                total = (m(x.abs(), *args, **kwargs) * g).sum()
+                parts = dict(zip(own, torch.autograd.grad(total, list(own.values()), allow_unused=True)))
         for name, t in parts.items():
             if t is not None and name in own:
                 key = id(own[name])
@@ -511,33 +511,33 @@ def outputs_check(name, out, out_same_dtype, out64, factor: float = 2.0) -> floa
     """The tolerance rule for a whole network's outputs computed two ways in one dtype (the fused
     and reference paths, a compiled graph and eager): the tensor's worst error against the
     float64 run is at most ``factor`` times the same-dtype reference run's worst, plus one unit
-    in the last place of the tensor's largest value. Per tensor, as :func:`gradients_check`,
-    because an output is carried through thirty layers whose sums the two paths order otherwise:
-    at one element the reference's own error can be accidentally tiny (a pixel whose expectation
-    is 4e-4 was off by 3e-9 in one path and 1.5e-7 in the other, while both paths' worst errors
-    over the map were 5.4e-6 and 5.9e-6), so a per-element bound (:func:`tolerance_check`, the op
-    tests' rule) would judge the rounding's luck. Absolute, since these outputs are positions
-    (index, expectation), probabilities, entropies and unit vectors whose errors come from the
-    cost volume's, not from their own size. NaN must be where the float64 run has it, and an
-    infinite value equal to it. (The rule bounds each tensor's worst error, not where it lies:
-    the ops' own tests bound each element.)
+    in the last place of that element's own value (its storage rounding). Per tensor, as
+    :func:`gradients_check`, because an output is carried through thirty layers whose sums the
+    two paths order otherwise: at one element the reference's own error can be accidentally tiny
+    (a pixel whose expectation is 4e-4 was off by 3e-9 in one path and 1.5e-7 in the other, while
+    both paths' worst errors over the map were 5.4e-6 and 5.9e-6), so a per-element bound
+    (:func:`tolerance_check`, the op tests' rule) would judge the rounding's luck. Absolute,
+    since these outputs are positions (index, expectation), probabilities, entropies and unit
+    vectors whose errors come from the cost volume's, not from their own size. NaN must be where
+    the float64 run has it, and an infinite value equal to it. (The rule bounds each tensor's
+    worst error, not where it lies: the ops' own tests bound each element.)
 
     Returns:
-        The reference's worst error (the bound is ``factor`` times it plus the ulp).
+        The reference's worst error (the bound is ``factor`` times it plus each element's ulp).
     """
     a, r, r64 = (t.detach().double() for t in (out, out_same_dtype, out64))
+    nan, inf, fin = r64.isnan(), r64.isinf(), r64.isfinite()
     for t, what in ((a, "output"), (r, "same-dtype reference")):
-        if not torch.equal(t.isnan(), r64.isnan()):
+        if not torch.equal(t.isnan(), nan):
             raise AssertionError(f"{name}: NaN pattern of the {what} differs from the float64 run")
-    inf = r64.isinf()
-    for t, what in ((a, "output"), (r, "same-dtype reference")):
         if not torch.equal(t[inf], r64[inf]):
             raise AssertionError(f"{name}: the {what} differs from the float64 run where that is infinite")
-    fin = r64.isfinite()
-    ref_worst = float((r - r64)[fin].abs().max()) if fin.any() else 0.0
-    err = float((a - r64)[fin].abs().max()) if fin.any() else 0.0
-    ulp = float(torch.finfo(out.dtype).eps) * (float(r64[fin].abs().max()) if fin.any() else 0.0)
-    if not err <= factor * ref_worst + ulp:
-        raise AssertionError(f"{name}: worst error {err:.3e} > {factor:g} x {ref_worst:.3e} (the same-dtype "
-                             f"reference's worst) + {ulp:.1e}")
+    if not fin.any():
+        return 0.0
+    ref_worst = float((r - r64)[fin].abs().max())
+    # the error past each element's own storage rounding, against the reference's worst
+    excess = float(((a - r64).abs() - torch.finfo(out.dtype).eps * r64.abs())[fin].max())
+    if not excess <= factor * ref_worst:
+        raise AssertionError(f"{name}: worst error past one ulp {excess:.3e} > {factor:g} x {ref_worst:.3e} (the "
+                             f"same-dtype reference's worst)")
     return ref_worst

@@ -1413,6 +1413,8 @@ def test_band_convolutions_are_bitwise_reproducible_on_two_threads():
     finally:
         torch.set_num_threads(n)
     assert all(torch.equal(grads[0], q) for q in grads[1:])
-    # and the same sum as the convolution
-    torch.testing.assert_close(grads[0], torch.autograd.grad(F.conv3d(x, m.weight, None, (2, 1, 1), (8, 0, 0)),
-                                                             m.weight, g)[0], rtol=1e-4, atol=1e-3)
+    # and the same sum as the convolution, in float64
+    m64, x64, g64 = copy.deepcopy(m).double(), x.double(), g.double()
+    torch.testing.assert_close(torch.autograd.grad(m64(x64), m64.weight, g64)[0],
+                               torch.autograd.grad(F.conv3d(x64, m64.weight, None, (2, 1, 1), (8, 0, 0)),
+                                                   m64.weight, g64)[0], rtol=1e-12, atol=1e-10)

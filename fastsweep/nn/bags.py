@@ -5,15 +5,15 @@ four gathers, products and sums over the whole volume forward, four products and
 backward, and the taps recomputed from the grid each time. On the CPU training step that was a
 quarter of the time (C = 4, D = 32, 256×64, batch 4: 0.47 s of 2.1 s on one thread, with the
 transfer convolution's padded copies around it). The grid is fixed by the rig, so its taps are
-too: here they are found once and kept as two bag lists per camera,
+too: here they are found once and kept as two bag lists, all cameras in each,
 
 * forward, one bag per sample point ``p`` of the (wrap-padded) grid: its taps inside the map, in
   the reference's tap order, with their bilinear weights;
 * backward, one bag per feature pixel ``j``: the ``(p, tap)`` pairs that read it, in ``(p, tap)``
   order,
 
-and both directions are one ``F.embedding_bag(mode="sum", per_sample_weights=...)`` per camera
-over rows of ``B·C`` values (the batch and channels of one pixel). The sums are the reference's
+and each direction is one ``F.embedding_bag(mode="sum", per_sample_weights=...)`` over rows of
+``B·C`` values (the batch and channels of one pixel). The sums are the reference's
 (taps outside the map contribute nothing, inside ones ``w·F`` in tap order); only their rounding
 may differ (fused multiply-adds). Non-finite features give what the reference gives: an inside
 tap of weight 0 beside an inf is NaN in both.
@@ -53,7 +53,7 @@ class SweepBags:
         K, N, H, W, _ = grid.shape
         if pad:
             grid = torch.cat([grid[..., W - pad:, :], grid, grid[..., :pad, :]], -2)
-        self.K, self.shape, self.h, self.w, self.pad = K, (N, H, W + 2 * pad), h, w, pad
+        self.K, self.shape, self.h, self.w = K, (N, H, W + 2 * pad), h, w
         self.points = N * H * (W + 2 * pad)
         # every camera's taps inside its map, sample-major and in the reference's tap order within
         # a sample (bilinear_taps is the reference's own), camera k's pixels and points offset by
@@ -64,9 +64,9 @@ class SweepBags:
         inside = torch.stack([t[2] for t in taps], -1)
         self._pix, self._wgt = idx[inside], torch.stack([t[1] for t in taps], -1)[inside]
         self._count = inside.sum(-1).reshape(-1)
-        self.entries = self._pix.numel()
         # int32 reads half the bytes; int64 once a row or an entry could pass 2^31 - 1
-        self._index = torch.int32 if max(self.entries, K * self.points, K * h * w) < 2 ** 31 - 1 else torch.int64
+        biggest = max(self._pix.numel(), K * self.points, K * h * w)
+        self._index = torch.int32 if biggest < 2 ** 31 - 1 else torch.int64
         self._fwd = self._bwd = None
 
     def forward(self):

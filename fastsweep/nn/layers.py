@@ -34,6 +34,7 @@ __all__ = ["WrapConv2d", "WrapConv3d", "WrapConvTranspose3d", "TransferConv", "D
 CPU_PADDED_COPY = True
 # On the CPU the paper's blocks keep their volumes D-major (see _d_major); False: NCDHW convolutions.
 CPU_D_MAJOR = True
+# The layout of the folded (1, 3, 3) convolutions' padded copy on the CPU (see WrapConv3d); None: x's.
 CPU_FOLD_LAYOUT = torch.channels_last
 
 

@@ -394,9 +394,9 @@ class OmniMVSNet(nn.Module):
 
     def _cpu_bags(self, features: Tensor):
         # the CPU sweep + transfer convolution as bags (fastsweep.nn.bags): ops="fused", a float32
-        # or float64 volume, outside torch.compile (which traces the registered ops)
-        # (anything else, a list of maps or the wrong camera count too, takes the reference path,
-        # which checks the features and names what is wrong)
+        # or float64 volume, outside torch.compile (which traces the registered ops); anything
+        # else, a list of maps or the wrong camera count too, takes the reference path, which
+        # checks the features and names what is wrong
         if not (CPU_BAGS and self.transfer is not None and self.ops == "fused" and isinstance(features, Tensor)
                 and features.ndim == 5 and features.shape[1] == self.num_cameras and features.device.type == "cpu"
                 and features.dtype in (torch.float32, torch.float64) and self.sweep.out_dtype in (None, features.dtype)
